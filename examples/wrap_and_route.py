@@ -2,20 +2,22 @@
 
     python examples/wrap_and_route.py
 
-Uses the tiny VGGT twin so that it runs anywhere; with the real model, build it as usual
-(e.g. ``VGGT.from_pretrained(...)``) and the rest is the same.
+Uses primeify's small trained VGGT teacher so that it runs anywhere; with the real model, build it
+as usual (e.g. ``VGGT.from_pretrained(...)``) and the rest is the same.
 """
 
 import torch
 
 import primeify
+import primeify.teachers
 from primeify.adapters import get_adapter
+from primeify.data import SyntheticScenes
 
 adapter = get_adapter("vggt")
-model = adapter.tiny_model().eval()  # or your own upstream VGGT / Pi3 / DA3 / VGGT-Omega
+model = primeify.teachers.pretrained("vggt")  # or your own upstream VGGT / Pi3 / DA3 / VGGT-Omega
 print(primeify.format_inspection(primeify.inspect(model)))
 
-images = torch.rand(1, 4, 3, 56, 56)  # (batch, views, 3, H, W) in [0, 1]
+images = SyntheticScenes(1, 8, 84, 112, seed=5)[0]["images"][None]  # (batch, views, 3, H, W) in [0, 1]
 with torch.no_grad():
     before = adapter.forward(model, images)
 

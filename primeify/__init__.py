@@ -19,6 +19,7 @@ from .errors import (
     NotWrappedError,
     PrimeifyError,
     TargetNotFoundError,
+    TeacherError,
     UninitializedWeightsError,
     UnsupportedModuleError,
 )
@@ -66,6 +67,7 @@ __all__ = [
     "NonFiniteInputError",
     "UninitializedWeightsError",
     "ArtifactError",
+    "TeacherError",
 ]
 
 

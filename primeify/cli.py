@@ -84,11 +84,35 @@ def _inspect(args: argparse.Namespace) -> int:
     from .adapters import get_adapter
     from .summary import format_inspection, inspect
 
-    adapter = get_adapter(args.backbone)
-    model = adapter.build(args.weights) if args.weights else adapter.tiny_model()
+    from .teachers.source import resolve_teacher
+
+    model, teacher = resolve_teacher(get_adapter(args.backbone), args.weights)
     info = inspect(model, args.backbone)
-    info["model"] = str(args.weights) if args.weights else "tiny configuration (no --weights given)"
+    info["model"] = teacher["description"]
     print(json.dumps(info, indent=2) if args.json else f"model: {info['model']}\n" + format_inspection(info))
+    return 0
+
+
+def _teacher_train(args: argparse.Namespace) -> int:
+    from .teachers.run import format_card, train_teacher
+
+    card = train_teacher(args.backbone, args.out, overrides=args.overrides, resume=args.resume, overwrite=args.overwrite)
+    if card is not None:  # the main process
+        print(json.dumps(card, indent=2) if args.json else format_card(card))
+        print(f"teacher written to {args.out}; use it with --weights {args.out}")
+    return 0
+
+
+def _teacher_show(args: argparse.Namespace) -> int:
+    from .teachers.card import read_card, shipped_teacher_dir
+    from .teachers.run import format_card
+
+    folder = args.weights or shipped_teacher_dir(args.backbone)
+    if folder is None:
+        raise UsageError(f"no trained {args.backbone} teacher ships with primeify; train one with `primeify teacher "
+                         f"train --backbone {args.backbone} --out DIR` and pass --weights DIR")
+    card = read_card(folder)
+    print(json.dumps(card, indent=2) if args.json else format_card(card))
     return 0
 
 
@@ -104,16 +128,36 @@ def _recipes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _teacher(adapter: object, weights: str | None, artifact: str | None) -> object:
-    """The upstream model from --weights, or the tiny configuration an artifact was distilled from."""
-    if weights:
-        return adapter.build(weights).eval()
-    seed = 0
-    if artifact is not None:
+def _teacher(adapter: object, weights: str | None, artifact: str | None) -> tuple[object, dict]:
+    """The model to work on and its record: --weights, else the teacher an artifact was distilled from, else the
+    backbone's shipped trained teacher (or its tiny random configuration)."""
+    from .teachers.source import resolve_teacher
+
+    record = None
+    if artifact is not None and weights is None:
         from .export import read_artifact
 
-        seed = (read_artifact(artifact).summary.get("teacher") or {}).get("tiny_seed") or 0
-    return adapter.tiny_model(seed).eval()
+        record = read_artifact(artifact).summary.get("teacher")
+    return resolve_teacher(adapter, weights, record=record)
+
+
+def _eval_teacher(args: argparse.Namespace, adapter: object) -> int:
+    """`eval` without an artifact: the trained teacher itself on its held-out scenes, against trivial baselines."""
+    from .teachers.card import read_card, shipped_teacher_dir
+    from .teachers.evaluate import evaluate_teacher, format_teacher_table
+
+    folder = args.weights or shipped_teacher_dir(args.backbone)
+    if folder is None:
+        raise UsageError(f"no trained {args.backbone} teacher ships with primeify: give --artifact DIR to evaluate a "
+                         "conversion, or --weights DIR for a teacher trained with `primeify teacher train`")
+    model, teacher = _teacher(adapter, str(folder), None)
+    data = dict(read_card(folder)["config"]["data"])
+    if args.height or args.width:
+        data.update(height=args.height or data["height"], width=args.width or data["width"])
+    report = evaluate_teacher(adapter, model.to(args.device), data, args.views, scenes=args.samples, device=args.device)
+    report.update(backbone=args.backbone, teacher=teacher["description"])
+    print(json.dumps(report, indent=2) if args.json else f"{teacher['description']}\n" + format_teacher_table(report))
+    return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -122,8 +166,14 @@ def _eval(args: argparse.Namespace) -> int:
     from .evaluate.runner import evaluate, format_evaluation
 
     adapter = get_adapter(args.backbone)
-    model = _teacher(adapter, args.weights, args.artifact).to(args.device)
-    wrap(model, args.backbone, artifact=args.artifact)
+    if args.artifact is None:
+        args.views = args.views or [4, 8, 16]
+        return _eval_teacher(args, adapter)
+    if args.views is not None and len(args.views) != 1:
+        raise UsageError("with --artifact, give one view count (--views N)")
+    args.views, args.samples = (args.views or [4])[0], args.samples or 4
+    model, teacher = _teacher(adapter, args.weights, args.artifact)
+    model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
     if args.data:
         from .data.folders import ImageSequences
 
@@ -135,11 +185,13 @@ def _eval(args: argparse.Namespace) -> int:
         from .data.synthetic import SyntheticScenes
 
         p = adapter.patch_size
-        size = (args.height or 4 * p, args.width or 4 * p)
+        default = teacher.get("resolution") or (4 * p, 4 * p)  # a trained teacher's own, else 4 x 4 patches
+        size = (args.height or default[0], args.width or default[1])
         dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
     samples = (_with_matching_truth(dataset[i]) for i in range(min(args.samples, len(dataset))))
     report = evaluate(adapter, model, samples, align=args.align, device=args.device)
-    report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes")
+    report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes",
+                  teacher=teacher["description"])
     print(json.dumps(report, indent=2) if args.json else format_evaluation(report))
     if args.plot:
         from .plots import plot_routing
@@ -169,7 +221,8 @@ def _bench_model(args: argparse.Namespace) -> int:
     if (args.artifact is None) == (args.fractions is None):
         raise UsageError("give exactly one of --artifact DIR (trained routers) or --fractions m,s,e (forced routing mix)")
     adapter = get_adapter(args.backbone)
-    model = _teacher(adapter, args.weights, args.artifact).to(args.device)
+    model, teacher = _teacher(adapter, args.weights, args.artifact)
+    model = model.to(args.device)
     for name in args.without:  # e.g. MapAnything-style VGGT: point_head,track_head skipped (world points from depth)
         children = [n for n, _ in model.named_children()]
         if name not in children:
@@ -188,13 +241,16 @@ def _bench_model(args: argparse.Namespace) -> int:
         for layer in prime_layers(model).values():
             layer.config.min_tokens = int(args.min_tokens)
     height, width = args.height, args.width
-    if height is None or width is None:  # the backbone's default, or 4 x 4 patches for a tiny model
-        height, width = adapter.default_resolution if args.weights else (4 * adapter.patch_size,) * 2
+    if height is None or width is None:  # the backbone's default, a trained teacher's own, or 4 x 4 patches
+        if teacher["kind"] == "checkpoint":
+            height, width = adapter.default_resolution
+        else:
+            height, width = teacher.get("resolution") or (4 * adapter.patch_size,) * 2
     if args.dtype == "auto":
         args.dtype = "bfloat16" if torch.device(args.device).type == "cuda" else "float32"
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
     if not args.json:
-        print(f"{args.backbone} ({'weights ' + str(args.weights) if args.weights else 'tiny configuration, random weights'}), "
+        print(f"{args.backbone} ({teacher['description']}), "
               f"{height}x{width}, {args.device} {args.dtype}, {torch.get_num_threads()} threads; {mode}")
         print(format_model_bench([]), flush=True)
     rows = bench_model(adapter.forward, model, args.frames, height=height, width=width,
@@ -230,7 +286,8 @@ def _build_parser() -> argparse.ArgumentParser:
                                   description="Distil routers and surrogates for a backbone. With no --weights and no "
                                   "--data, runs the embedded demonstration: a tiny backbone on synthetic scenes.")
     convert.add_argument("--backbone", required=True, choices=backbones)
-    convert.add_argument("--weights", help="local checkpoint file or folder of the upstream model")
+    convert.add_argument("--weights", help="local checkpoint file or folder of the upstream model, or a teacher folder "
+                         "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
     convert.add_argument("--data", help="folder of images, or of scene folders of images")
     convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without weights and data)")
     convert.add_argument("--out", required=True, help="output folder for checkpoints, logs and the artifact")
@@ -243,26 +300,53 @@ def _build_parser() -> argparse.ArgumentParser:
 
     inspect = commands.add_parser("inspect", help="show the global-attention targets and what a wrap adds")
     inspect.add_argument("--backbone", required=True, choices=backbones)
-    inspect.add_argument("--weights", help="local checkpoint (default: the tiny configuration)")
+    inspect.add_argument("--weights", help="local checkpoint or teacher folder (default: the shipped trained teacher, "
+                         "else the tiny configuration)")
     inspect.add_argument("--json", action="store_true")
     inspect.set_defaults(func=_inspect)
 
     evaluate = commands.add_parser("eval", help="Prime vs teacher (fidelity) and vs ground truth, side by side")
     evaluate.add_argument("--backbone", required=True, choices=backbones)
-    evaluate.add_argument("--weights", help="local checkpoint (default: the tiny configuration the artifact came from)")
-    evaluate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
+    evaluate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came "
+                          "from; without --artifact, the shipped trained teacher)")
+    evaluate.add_argument("--artifact", help="artifact folder from `primeify convert`; without it, the trained teacher "
+                          "itself is measured on its held-out scenes against trivial baselines")
     evaluate.add_argument("--data", help="image folders (ground truth from cameras.json / depth/*.npy when present); "
                           "default: synthetic scenes, which always have it")
-    evaluate.add_argument("--samples", type=int, default=4)
-    evaluate.add_argument("--views", type=int, default=4)
-    evaluate.add_argument("--height", type=int, help="synthetic scenes only (default: 4 patches)")
-    evaluate.add_argument("--width", type=int, help="synthetic scenes only (default: 4 patches)")
+    evaluate.add_argument("--samples", type=int, help="samples (default 4; without --artifact, the teacher card's "
+                          "held-out scene count per view count)")
+    evaluate.add_argument("--views", type=_ints, help="view count (default 4); without --artifact a comma-separated "
+                          "list (default 4,8,16)")
+    evaluate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
+    evaluate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--align", choices=["frame", "sequence"], default="frame", help="median depth scale per frame or sequence")
     evaluate.add_argument("--seed", type=int, default=1234, help="of the sampled scenes (not the training ones)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--plot", help="write the routing-per-layer figure to this PNG (needs matplotlib)")
     evaluate.set_defaults(func=_eval)
+
+    teacher = commands.add_parser("teacher", help="train or show the small trained teachers (synthetic scenes)")
+    teacher_kinds = teacher.add_subparsers(dest="action", metavar="ACTION")
+    teacher_kinds.required = True
+    from .teachers.config import TEACHER_NAMES
+
+    train = teacher_kinds.add_parser("train", help="train a teacher twin on synthetic scenes (reproduces a shipped one)",
+                                     description="Train a small twin of the backbone on synthetic scenes with exact "
+                                     "ground truth; writes model.safetensors and card.json (held-out accuracy) to --out.")
+    train.add_argument("--backbone", required=True, choices=list(TEACHER_NAMES))
+    train.add_argument("--out", required=True, help="output folder for checkpoints, log, weights and card")
+    resume = train.add_mutually_exclusive_group()
+    resume.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    resume.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    train.add_argument("--json", action="store_true", help="print the card as JSON")
+    train.add_argument("overrides", nargs="*", metavar="key=value", help="configuration overrides, e.g. train.steps=100")
+    train.set_defaults(func=_teacher_train)
+    show = teacher_kinds.add_parser("show", help="a teacher's card: configuration, training, held-out accuracy")
+    show.add_argument("--backbone", required=True, choices=list(TEACHER_NAMES))
+    show.add_argument("--weights", help="teacher folder (default: the shipped one)")
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(func=_teacher_show)
 
     recipes = commands.add_parser("recipes", help="list or show the shipped recipes")
     recipes.add_argument("action", choices=["list", "show"])
@@ -273,7 +357,8 @@ def _build_parser() -> argparse.ArgumentParser:
                                 description="Full forward pass, original vs Prime, per frame count; `bench layer` "
                                 "for one global-attention layer.")
     bench.add_argument("--backbone", choices=backbones)
-    bench.add_argument("--weights", help="local checkpoint (default: the tiny configuration, random weights)")
+    bench.add_argument("--weights", help="local checkpoint or teacher folder (default: the artifact's teacher, else "
+                       "the shipped trained teacher, else the tiny configuration)")
     bench.add_argument("--artifact", help="trained artifact from `primeify convert` (routed policy)")
     bench.add_argument("--fractions", type=lambda t: _floats(t, 3), help="force the routing mix mean,surrogate,exact")
     bench.add_argument("--frames", type=_ints, default=[2, 4, 8], help="comma-separated frame counts")

@@ -2,7 +2,8 @@
 
 teacher (adapter) -> wrap -> stage 1 + stage 2 distillation -> thresholds (fixed or calibrated on
 held-out samples) -> artifact + summary. With no weights and no data it runs the embedded
-demonstration: the backbone's tiny configuration on synthetic scenes.
+demonstration: the backbone's shipped trained teacher (or, for a backbone without one, its tiny
+random-weight configuration) on synthetic scenes at the teacher's resolution.
 """
 
 from __future__ import annotations
@@ -22,17 +23,11 @@ from torch.utils.data import Dataset, Subset
 from . import export
 from .recipe import dump_recipe, load_recipe
 from .surgery import min_tokens_set_to, prime_layers, routing_report, set_policy, wrap
+from .teachers.source import resolve_teacher
 
-__all__ = ["convert", "format_summary", "build_teacher", "build_datasets", "calibrate_thresholds", "held_out_report"]
+__all__ = ["convert", "format_summary", "build_datasets", "calibrate_thresholds", "held_out_report"]
 
 RUN_FILES = ("recipe.yaml", "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
-
-
-def build_teacher(adapter: Any, weights: str | Path | None, seed: int) -> tuple[nn.Module, bool]:
-    """The model to convert (eval mode) and whether it is the demonstration's tiny random one."""
-    if weights is None:
-        return adapter.tiny_model(seed).eval(), True
-    return adapter.build(weights).eval(), False
 
 
 def build_datasets(adapter: Any, data: dict[str, Any], seed: int) -> tuple[Dataset, Dataset | None, list[str]]:
@@ -140,9 +135,11 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     if resume and not (out / "train").is_dir():
         raise FileNotFoundError(f"--resume: {out} holds no run to resume")
     seed = cfg["distill"]["seed"]
-    model, is_demo = build_teacher(adapter, weights, seed)
-    if is_demo:
-        log(f"DEMONSTRATION: a tiny random-weight {backbone} and synthetic scenes (pass --weights and --data for a real run)")
+    model, teacher = resolve_teacher(adapter, weights, seed=seed)
+    if demo:
+        log(f"DEMONSTRATION: {teacher['description']}, on synthetic scenes (pass --weights and --data for a real run)")
+    else:
+        log(f"teacher: {teacher['description']}")
     train, val, skipped = build_datasets(adapter, cfg["data"], seed)
     existing = _check_out(out, resume, overwrite)  # on every process, before any of them writes
     processes = PartialState(cpu=not torch.cuda.is_available())  # cpu=True: torchrun on CPUs means gloo
@@ -160,8 +157,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
 
     distiller = Distiller(model, adapter.forward, train, cfg["distill"], out / "train", batch_size=cfg["data"]["batch_size"])
     stages = distiller.fit(resume="latest" if resume else None)
-    summary: dict[str, Any] = {"backbone": backbone, "demo": is_demo, "teacher": {"weights": str(weights) if weights else None,
-                                                                             "tiny_seed": seed if is_demo else None},
+    summary: dict[str, Any] = {"backbone": backbone, "demo": demo, "teacher": teacher,
                                "train_samples": len(train),
                                "held_out_samples": len(val) if val is not None else 0, "skipped_images": skipped,
                                "stages": [vars(s) for s in stages]}
@@ -187,7 +183,8 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    lines = [f"primeify convert: {summary['backbone']}{' (demonstration)' if summary['demo'] else ''}"]
+    lines = [f"primeify convert: {summary['backbone']}{' (demonstration)' if summary['demo'] else ''}",
+             f"  teacher: {summary['teacher']['description']}"]
     for stage in summary["stages"]:
         losses = ", ".join(f"{k} {v:.4f}" for k, v in stage["losses"].items())
         lines.append(f"  {stage['name']}: {stage['steps']} steps, final losses {losses}")

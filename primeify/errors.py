@@ -12,6 +12,7 @@ __all__ = [
     "NonFiniteInputError",
     "UninitializedWeightsError",
     "ArtifactError",
+    "TeacherError",
 ]
 
 
@@ -52,3 +53,7 @@ class UninitializedWeightsError(PrimeifyError, ValueError):
 
 class ArtifactError(PrimeifyError, ValueError):
     """A saved artifact is missing, corrupt, or does not match the model."""
+
+
+class TeacherError(PrimeifyError, ValueError):
+    """A trained teacher's card or weights file is missing, damaged, or does not match the other."""

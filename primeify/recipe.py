@@ -20,7 +20,8 @@ import yaml
 
 from .errors import PrimeifyError
 
-__all__ = ["RecipeError", "SCHEMA_VERSION", "load_recipe", "validate_recipe", "list_recipes", "parse_overrides", "dump_recipe"]
+__all__ = ["RecipeError", "Field", "SCHEMA_VERSION", "load_recipe", "validate_recipe", "validate_schema", "list_recipes",
+           "parse_overrides", "merge", "dump_recipe"]
 
 SCHEMA_VERSION = 1
 
@@ -150,10 +151,15 @@ def _validate(raw: Any, schema: dict[str, Any], prefix: str, errors: list[str]) 
     return out
 
 
+def validate_schema(raw: Any, schema: dict[str, Any], errors: list[str]) -> dict[str, Any]:
+    """``raw`` checked against ``schema`` (sections of `Field`), defaults filled in; problems go to ``errors``."""
+    return _validate(raw, schema, "", errors)
+
+
 def validate_recipe(raw: dict[str, Any], source: str = "recipe", backbones: Sequence[str] | None = None) -> dict[str, Any]:
     """The fully resolved recipe (defaults filled in), or `RecipeError` listing every problem."""
     errors: list[str] = []
-    recipe = _validate(raw, SCHEMA, "", errors)
+    recipe = validate_schema(raw, SCHEMA, errors)
     if recipe.get("backbone") is None:
         errors.append("backbone: required" + (f" (one of {', '.join(backbones)})" if backbones else ""))
     elif backbones is not None and recipe["backbone"] not in backbones:
@@ -186,10 +192,11 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``extra`` laid over it, section by section."""
     out = dict(base)
     for key, value in extra.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
     return out
 
 
@@ -226,7 +233,7 @@ def load_recipe(name_or_path: str | Path, overrides: Sequence[str] = (), *, back
     extra = parse_overrides(overrides)
     if backbone is not None:
         extra["backbone"] = backbone
-    return validate_recipe(_merge(raw, extra), source, backbones)
+    return validate_recipe(merge(raw, extra), source, backbones)
 
 
 def dump_recipe(recipe: dict[str, Any], path: str | Path) -> None:

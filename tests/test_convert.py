@@ -10,6 +10,7 @@ import primeify
 from primeify.adapters import get_adapter
 from primeify.cli import main
 from primeify.export import CONFIG_NAME, WEIGHTS_NAME
+from primeify.teachers.source import resolve_teacher
 
 FAST = ["data.num_scenes=4", "data.val_samples=2", "data.views=2", "data.height=28", "data.width=28",
         "distill.stage1.epochs=1", "distill.stage2.epochs=1", "distill.checkpoint_every=1"]
@@ -31,9 +32,15 @@ def test_demo_writes_artifact_recipe_summary_and_checkpoints(demo_run, capsys):
     assert sum(summary["held_out"]["mix"].values()) == pytest.approx(1.0)
 
 
+def test_the_demo_distils_the_shipped_trained_teacher_and_says_so(demo_run):
+    summary = json.loads((demo_run / "summary.json").read_text())
+    assert summary["teacher"]["kind"] == "trained" and summary["teacher"]["name"] == "vggt-s"
+    assert summary["teacher"]["description"].startswith("trained synthetic teacher vggt-s, held-out AUC@30 = ")
+
+
 def test_the_artifact_loads_back_into_a_fresh_teacher(demo_run):
     adapter = get_adapter("vggt")
-    model = primeify.wrap(adapter.tiny_model(seed=67), artifact=demo_run)
+    model = primeify.wrap(resolve_teacher(adapter)[0], artifact=demo_run)
     assert all(layer.policy.name == "routed" for layer in primeify.prime_layers(model).values())
     meta = json.loads((demo_run / CONFIG_NAME).read_text())
     assert model.aggregator.global_blocks[0].attn.config.tau_high == meta["thresholds"]["aggregator.global_blocks.0.attn"]["tau_high"]

@@ -1,4 +1,4 @@
-"""A plain `pip install .` must carry every subpackage, the adapters and the recipes."""
+"""A plain `pip install .` must carry every subpackage, the adapters, the recipes and the trained teachers."""
 
 import subprocess
 import sys
@@ -15,5 +15,9 @@ def test_wheel_holds_every_package_and_recipe(tmp_path):
     expected = {f"primeify/{p.relative_to(ROOT / 'primeify').as_posix()}" for p in (ROOT / "primeify").rglob("*.py")}
     expected |= {f"primeify/adapters/{p.name}" for p in (ROOT / "adapters").glob("*.py")}
     expected |= {f"primeify/recipes/{p.name}" for p in (ROOT / "recipes").glob("*.yaml")}
+    weights = ROOT / "primeify" / "teachers" / "weights"
+    shipped = {f"primeify/teachers/weights/{p.relative_to(weights).as_posix()}" for p in weights.glob("*/*")}
+    assert {"primeify/teachers/weights/vggt-s/model.safetensors", "primeify/teachers/weights/pi3-s/card.json"} <= shipped
+    expected |= shipped
     assert expected - set(names) == set()
     assert not any(n.startswith("adapters/") for n in names)  # never a top-level `adapters` module

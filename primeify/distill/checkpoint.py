@@ -21,7 +21,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-__all__ = ["save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint", "rng_state", "set_rng_state"]
+__all__ = ["save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint", "rng_state", "set_rng_state",
+           "append_jsonl", "truncate_jsonl"]
 
 _PATTERN = re.compile(r"checkpoint-(\d+)$")
 
@@ -117,3 +118,19 @@ def load_checkpoint(path: str | Path, rank: int = 0) -> dict[str, Any]:
         }
     except (OSError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} is incomplete or corrupt ({exc}); resume from an older one or start over") from exc
+
+
+def append_jsonl(path: str | Path, record: dict[str, Any]) -> None:
+    """One JSON line appended to a run's log."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def truncate_jsonl(path: str | Path, key: str, last: int) -> None:
+    """Drop the log lines whose ``key`` is past ``last`` (the resumed checkpoint): every step is logged once."""
+    path = Path(path)
+    if path.is_file():
+        lines = [line for line in path.read_text().splitlines() if line and json.loads(line)[key] <= last]
+        path.write_text("".join(line + "\n" for line in lines))

@@ -21,7 +21,6 @@ uninterrupted run would have seen, on any number of processes that divides the b
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -36,11 +35,13 @@ from torch.utils.data import Dataset
 from ..attention import PrimeAttention
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
+    append_jsonl,
     latest_checkpoint,
     load_checkpoint,
     rng_state,
     save_checkpoint,
     set_rng_state,
+    truncate_jsonl,
 )
 
 __all__ = ["Distiller", "StageSummary", "STAGES"]
@@ -241,7 +242,7 @@ class Distiller:
             bar.update(1)
             bar.set_postfix({k: f"{v:.4f}" for k, v in terms_sum.items()})
             if acc.is_main_process and global_step % self.cfg["log_every"] == 0:
-                self._log({"stage": stage, "step": step + 1, "global_step": global_step, "lr": schedule.get_last_lr()[0],
+                append_jsonl(self.log_file, {"stage": stage, "step": step + 1, "global_step": global_step, "lr": schedule.get_last_lr()[0],
                            "time": time.perf_counter() - began, **terms_sum})
             if global_step % self.cfg["checkpoint_every"] == 0 or step + 1 == total:
                 summary = _summarise(stage, step + 1, history, time.perf_counter() - began)
@@ -269,15 +270,9 @@ class Distiller:
                             rng=dict(enumerate(rngs)), keep=self.cfg["keep_checkpoints"])
         acc.wait_for_everyone()
 
-    def _log(self, record: dict[str, Any]) -> None:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.log_file, "a") as f:
-            f.write(json.dumps(record) + "\n")
-
     def _truncate_log(self, global_step: int) -> None:
-        if self.accelerator.is_main_process and self.log_file.is_file():
-            lines = [line for line in self.log_file.read_text().splitlines() if json.loads(line)["global_step"] <= global_step]
-            self.log_file.write_text("".join(line + "\n" for line in lines))
+        if self.accelerator.is_main_process:
+            truncate_jsonl(self.log_file, "global_step", global_step)
 
 
 def _summarise(stage: str, steps: int, history: list[dict[str, float]], seconds: float) -> StageSummary:

@@ -98,7 +98,8 @@ def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], 
 
 
 def format_evaluation(report: dict[str, Any]) -> str:
-    lines = [f"{report['samples']} samples"]
+    lines = [f"teacher: {report['teacher']}"] if "teacher" in report else []
+    lines.append(f"{report['samples']} samples")
     mix = report["routing"]["mix"]
     lines.append("routing mix: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items()))
     lines += ["", f"{'layer':<44} {'mean':>5} {'surr':>5} {'exact':>5} {'cosine':>8} {'rel err':>8}"]

@@ -16,7 +16,7 @@ outputs ``pose_enc`` (B,S,9), ``pose_enc_list``, ``depth`` (B,S,H,W,1), ``depth_
 
 Simplified: dense heads are per-patch linear decoders (not DPT), the camera head's pose branch is one
 Linear, there is no track head, and the twin adds ``depth``/``num_heads``/``patch_embed``/
-``intermediate_layer_idx`` constructor arguments that upstream ``VGGT`` hard-codes.
+``camera_heads``/``camera_trunk_depth``/``intermediate_layer_idx`` constructor arguments that upstream ``VGGT`` hard-codes.
 """
 
 from __future__ import annotations
@@ -374,7 +374,7 @@ class VGGT(nn.Module):
     def __init__(self, img_size: int = 518, patch_size: int = 14, embed_dim: int = 1024,
                  enable_camera: bool = True, enable_point: bool = True, enable_depth: bool = True,
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
-                 patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16,
+                 patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
                  intermediate_layer_idx: Sequence[int] | None = None) -> None:
         super().__init__()
         if enable_track:
@@ -383,7 +383,8 @@ class VGGT(nn.Module):
         layers = intermediate_layer_idx or ((4, 11, 17, 23) if depth == 24 else
                                             [max(0, int(depth * f) - 1) for f in (0.25, 0.5, 0.75, 1.0)])
         dim2 = 2 * embed_dim
-        self.camera_head = CameraHead(dim2, num_heads=camera_heads) if enable_camera else None
+        self.camera_head = (CameraHead(dim2, trunk_depth=camera_trunk_depth, num_heads=camera_heads)
+                            if enable_camera else None)
         self.point_head = DPTHead(dim2, patch_size, 4, "inv_log", layers) if enable_point else None
         self.depth_head = DPTHead(dim2, patch_size, 2, "exp", layers) if enable_depth else None
         self.track_head = None

@@ -12,6 +12,7 @@ from primeify.cli import main
 from primeify.data.synthetic import SyntheticScenes
 from primeify.evaluate.geometry import points_from_depth
 from primeify.evaluate.runner import evaluate
+from primeify.teachers.source import resolve_teacher
 
 
 def test_points_from_depth_reproduces_the_rendered_world_points():
@@ -60,8 +61,8 @@ def test_eval_command_on_a_demo_artifact(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["samples"] == 2 and sum(report["routing"]["mix"].values()) == pytest.approx(1.0)
     assert set(report["ground_truth"]["prime"]) >= {"abs_rel", "delta", "rra@30", "auc@30", "chamfer"}
-    assert set(report["layer_fidelity"]) == set(primeify.inspect(get_adapter("pi3").tiny_model())["layers"][i]["path"]
-                                                 for i in range(2))
+    adapter = get_adapter("pi3")
+    assert list(report["layer_fidelity"]) == adapter.targets(resolve_teacher(adapter)[0])  # the shipped teacher's
 
 
 def test_eval_refuses_a_missing_artifact(tmp_path, capsys):

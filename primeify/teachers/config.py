@@ -1,0 +1,155 @@
+"""Teacher configurations: which architecture, at what size, trained how, on which scenes.
+
+A configuration has the same shape for every teacher (``model``, ``data``, ``train``, ``loss``),
+validated like the distillation recipes (`primeify.recipe`): every problem at once with its dotted
+path, unknown keys with the closest valid one. ``model`` differs per backbone. The defaults below are
+the shipped teachers' own configurations; ``key=value`` overrides go through the same validator.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+from torch import nn
+
+from ..recipe import Field, RecipeError, merge, parse_overrides, validate_schema
+
+__all__ = ["TEACHER_NAMES", "teacher_config", "load_teacher_config", "dump_teacher_config", "build_model"]
+
+# The shipped trained teacher of each backbone.
+TEACHER_NAMES = {"vggt": "vggt-s", "pi3": "pi3-s"}
+
+_MODEL = {
+    "vggt": {
+        "embed_dim": Field(int, 192, minimum=8),
+        "num_heads": Field(int, 6, minimum=1),
+        "depth": Field(int, 6, minimum=1),  # frame/global block pairs
+        "camera_trunk_depth": Field(int, 1, minimum=1),
+    },
+    "pi3": {
+        "embed_dim": Field(int, 192, minimum=8),
+        "num_heads": Field(int, 6, minimum=1),
+        "depth": Field(int, 6, minimum=1),  # frame/global block pairs: decoder of 2 * depth blocks
+        "encoder_depth": Field(int, 2, minimum=1),
+        "head_dim": Field(int, 96, minimum=8),
+        "head_heads": Field(int, 3, minimum=1),
+    },
+}
+
+
+_LOSS = {
+    "vggt": {
+        "camera": Field(float, 1.0, minimum=0.0),
+        "depth": Field(float, 1.0, minimum=0.0),
+        "points": Field(float, 1.0, minimum=0.0),  # world points (the point head)
+        "gradient": Field(float, 1.0, minimum=0.0),
+        "conf_alpha": Field(float, 0.2, minimum=0.0),
+    },
+    "pi3": {
+        "camera": Field(float, 1.0, minimum=0.0),
+        "points": Field(float, 1.0, minimum=0.0),  # local points, scale-aligned
+        "conf": Field(float, 0.1, minimum=0.0),
+        "gradient": Field(float, 1.0, minimum=0.0),
+    },
+}
+
+
+def _schema(backbone: str) -> dict[str, Any]:
+    return {
+        "version": Field(int, 1, choices=(1,)),
+        "name": Field(str, TEACHER_NAMES[backbone]),
+        "backbone": Field(str, backbone, choices=tuple(TEACHER_NAMES)),
+        "model": _MODEL[backbone],
+        "data": {
+            "height": Field(int, 84, minimum=14),
+            "width": Field(int, 112, minimum=14),
+            "min_views": Field(int, 4, minimum=2),
+            "max_views": Field(int, 16, minimum=2),
+            "batch_size": Field(int, 2, minimum=1),
+            "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
+            "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
+            "held_out_scenes": Field(int, 16, minimum=1),
+        },
+        "train": {
+            "steps": Field(int, 3000, minimum=1),
+            "lr": Field(float, 5e-4, minimum=0.0),
+            "weight_decay": Field(float, 0.05, minimum=0.0),
+            "warmup_steps": Field(int, 200, minimum=0),
+            "max_grad_norm": Field(float, 1.0, minimum=0.0, nullable=True),
+            "seed": Field(int, 0),
+            "mixed_precision": Field(str, "no", choices=("no", "bf16")),
+            "checkpoint_every": Field(int, 100, minimum=1),
+            "keep_checkpoints": Field(int, 2, minimum=1),
+            "log_every": Field(int, 10, minimum=1),
+        },
+        "loss": _LOSS[backbone],
+    }
+
+
+def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, Any] | None = None,
+                   source: str = "teacher configuration") -> dict[str, Any]:
+    """The validated configuration of ``backbone``'s teacher: defaults, then ``raw``, then ``overrides``.
+
+    Raises:
+        RecipeError: every problem, each with its dotted path (unknown keys, wrong types, ranges).
+    """
+    if backbone not in TEACHER_NAMES:
+        raise RecipeError([f"backbone: {backbone!r} has no teacher configuration; allowed: "
+                           f"{', '.join(TEACHER_NAMES)}"], source)
+    extra = parse_overrides(overrides)
+    if "backbone" in extra and extra["backbone"] != backbone:
+        raise RecipeError([f"backbone: {extra['backbone']!r} conflicts with --backbone {backbone}"], "command line")
+    errors: list[str] = []
+    cfg = validate_schema(merge(copy.deepcopy(raw or {}), extra), _schema(backbone), errors)
+    data = cfg["data"]
+    for key in ("height", "width"):
+        if isinstance(data[key], int) and data[key] % 14:
+            errors.append(f"data.{key}: {data[key]} is not a multiple of the patch size 14")
+    if isinstance(data["min_views"], int) and isinstance(data["max_views"], int) and data["min_views"] > data["max_views"]:
+        errors.append(f"data.min_views: {data['min_views']} is above data.max_views {data['max_views']}")
+    model = cfg["model"]
+    if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
+        errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")
+    if errors:
+        raise RecipeError(errors, source)
+    return cfg
+
+
+def load_teacher_config(path: str | Path, backbone: str | None = None, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """A configuration saved by `dump_teacher_config` (a run's ``teacher.yaml``), validated again."""
+    raw = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(raw, dict):
+        raise RecipeError(["expected a mapping"], str(path))
+    found = raw.get("backbone")
+    if backbone is not None and found not in (None, backbone):
+        raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], str(path))
+    return teacher_config(backbone or found, overrides, raw, str(path))
+
+
+def dump_teacher_config(cfg: dict[str, Any], path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(cfg, sort_keys=False))
+
+
+def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
+    """The twin of ``cfg["backbone"]`` at ``cfg["model"]``'s size, in eval mode (initialised from ``seed``)."""
+    import torch
+
+    if seed is not None:
+        torch.manual_seed(seed)
+    m, data = cfg["model"], cfg["data"]
+    if cfg["backbone"] == "vggt":
+        from ..twins.vggt import VGGT
+
+        model: nn.Module = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
+                                num_heads=m["num_heads"], patch_embed="conv", camera_heads=m["num_heads"],
+                                camera_trunk_depth=m["camera_trunk_depth"])
+    else:
+        from ..twins.pi3 import Pi3
+
+        model = Pi3(embed_dim=m["embed_dim"], num_heads=m["num_heads"], dec_depth=2 * m["depth"],
+                    enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"])
+    return model.eval()

@@ -1,0 +1,89 @@
+"""Held-out accuracy of a teacher against ground truth and against trivial baselines.
+
+The scenes are ``SyntheticScenes(seed=held_out_seed)``, a seed no training step draws from, so
+they are scene-disjoint from training. Per view count: depth AbsRel and delta < 1.25 after median
+alignment per frame and per sequence, relative pose RRA@30 / RTA@30 / AUC@30, and point accuracy,
+completeness and summed Chamfer distance (``cd_sum``) after a similarity alignment. The baselines
+are measured the same way on the same scenes: a constant depth, identity cameras, and the points
+that constant depth gives through the true intrinsics from identity cameras.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..data.synthetic import SyntheticScenes
+from ..evaluate.metrics import depth_metrics, pointcloud_metrics, pose_metrics
+
+__all__ = ["METRICS", "geometry_scores", "evaluate_teacher", "format_teacher_table"]
+
+METRICS = ("abs_rel_seq", "delta_seq", "abs_rel_frame", "delta_frame", "rra@30", "rta@30", "auc@30",
+           "acc", "comp", "cd_sum")
+
+
+def geometry_scores(pred: dict[str, Tensor], sample: dict[str, Tensor]) -> dict[str, float]:
+    """Every metric of `METRICS` for one sample; ``pred`` holds ``depth`` (S, H, W), ``extrinsics``
+    (S, 3|4, 4) world-to-camera and ``points`` (S, H, W, 3)."""
+    valid = sample["valid"]
+    out: dict[str, float] = {}
+    for align, tag in (("sequence", "seq"), ("frame", "frame")):
+        d = depth_metrics(pred["depth"], sample["depth"], valid, align=align)
+        out[f"abs_rel_{tag}"], out[f"delta_{tag}"] = float(d["abs_rel"]), float(d["delta"])
+    out.update({k: float(v) for k, v in pose_metrics(pred["extrinsics"], sample["extrinsics"]).items()})
+    c = pointcloud_metrics(pred["points"], sample["world_points"], valid)
+    out.update(acc=float(c["acc"]), comp=float(c["comp"]), cd_sum=float(c["cd_sum"]))
+    return out
+
+
+def _baseline(sample: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Constant depth 1 and identity cameras; points by unprojecting that depth with the true intrinsics."""
+    S, H, W = sample["depth"].shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (H, W, 3)
+    rays = torch.einsum("sij,hwj->shwi", torch.linalg.inv(sample["intrinsics"].float()), pix)  # (S, H, W, 3), z = 1
+    eye = torch.eye(3, 4).expand(S, 3, 4)
+    return {"depth": torch.ones(S, H, W), "extrinsics": eye, "points": rays}
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    return {k: sum(r[k] for r in rows) / len(rows) for k in rows[0]}
+
+
+@torch.no_grad()
+def evaluate_teacher(adapter: Any, model: nn.Module, data: dict[str, Any], views: Sequence[int] = (4, 8, 16),
+                     scenes: int | None = None, device: str = "cpu") -> dict[str, Any]:
+    """Teacher and baseline scores per view count on the held-out scenes of ``data`` (a teacher config's section).
+
+    Returns ``{"seed", "scenes", "height", "width", "views": {S: {"teacher": {...}, "baseline": {...}}}}``.
+    """
+    scenes = scenes or data["held_out_scenes"]
+    height, width = data["height"], data["width"]
+    model.eval()
+    table: dict[str, Any] = {}
+    for count in views:
+        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"])
+        teacher_rows, baseline_rows = [], []
+        for i in range(scenes):
+            sample = dataset[i]
+            outputs = adapter.forward(model, sample["images"][None].to(device))
+            geo = {k: v[0].float().cpu() for k, v in adapter.geometry(outputs, height, width).items()}
+            teacher_rows.append(geometry_scores(geo, sample))
+            baseline_rows.append(geometry_scores(_baseline(sample), sample))
+        table[str(count)] = {"teacher": _mean(teacher_rows), "baseline": _mean(baseline_rows)}
+    return {"seed": data["held_out_seed"], "scenes": scenes, "height": height, "width": width, "views": table}
+
+
+def format_teacher_table(report: dict[str, Any]) -> str:
+    """The held-out table: one teacher row and one baseline row per view count."""
+    head = f"{'views':>5} {'model':<9}" + "".join(f"{k:>14}" for k in METRICS)
+    lines = [f"held-out synthetic scenes: seed {report['seed']}, {report['scenes']} scenes per view count, "
+             f"{report['height']}x{report['width']}; depth median-aligned per sequence (seq) or per frame; "
+             "points after a similarity alignment (cd_sum = acc + comp)", head]
+    for count, rows in report["views"].items():
+        for who in ("teacher", "baseline"):
+            lines.append(f"{count:>5} {who:<9}" + "".join(f"{rows[who][k]:>14.4f}" for k in METRICS))
+    return "\n".join(lines)

@@ -1,0 +1,169 @@
+"""`TeacherTrainer`: train a teacher twin on synthetic scenes with exact ground truth, on `accelerate`.
+
+Every step draws its view count S in [min_views, max_views] and its scenes from (seed, step) alone:
+step t renders ``SyntheticScenes(seed)[t * batch + i]`` seen by S cameras, so the data never
+repeats, any number of processes that divides the batch sees the same global batch, and a run
+resumed from a checkpoint replays exactly what an uninterrupted one would have seen. AdamW with
+linear warm-up and cosine decay; checkpoints (weights, optimizer, scheduler, RNG) are the
+distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..data.synthetic import SyntheticScenes
+from ..distill.checkpoint import (
+    append_jsonl,
+    latest_checkpoint,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    truncate_jsonl,
+)
+from .losses import pi3_loss, vggt_loss
+
+__all__ = ["TeacherTrainer", "views_for_step", "training_batch"]
+
+_LOSSES = {"vggt": vggt_loss, "pi3": pi3_loss}
+_KEYS = ("images", "depth", "world_points", "valid", "intrinsics", "extrinsics")
+
+
+def views_for_step(data: dict[str, Any], seed: int, step: int) -> int:
+    """The view count of ``step``: uniform in [min_views, max_views], a function of (seed, step) only."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    return int(torch.randint(data["min_views"], data["max_views"] + 1, (1,), generator=g))
+
+
+def training_batch(data: dict[str, Any], step: int, indices: range) -> dict[str, Tensor]:
+    """Samples ``indices`` of the global batch of ``step``, stacked: images (b, S, 3, H, W) and ground truth."""
+    views = views_for_step(data, data["seed"], step)
+    scenes = SyntheticScenes(2**31 - 1, views, data["height"], data["width"], seed=data["seed"])
+    samples = [scenes[step * data["batch_size"] + i] for i in indices]
+    return {k: torch.stack([s[k] for s in samples]) for k in _KEYS}
+
+
+def _flatten(outputs: dict[str, Any]) -> dict[str, Tensor]:
+    from primeify.adapters.common import flatten_outputs
+
+    return flatten_outputs(outputs)
+
+
+class TeacherTrainer:
+    """Train the model of a teacher configuration (`primeify.teachers.config`).
+
+    Args:
+        model: the twin built from ``cfg`` (`build_model`).
+        cfg: the validated teacher configuration.
+        out_dir: where ``checkpoint-<step>/`` and ``log.jsonl`` go.
+        accelerator: an `accelerate.Accelerator`; one is made if None (gloo on CPUs under torchrun).
+    """
+
+    def __init__(self, model: nn.Module, cfg: dict[str, Any], out_dir: str | Path, *, accelerator: Any = None) -> None:
+        from accelerate import Accelerator
+
+        self.cfg, self.out_dir = cfg, Path(out_dir)
+        gpu = torch.cuda.is_available()
+        self.accelerator = accelerator or Accelerator(mixed_precision=cfg["train"]["mixed_precision"], cpu=not gpu)
+        world, batch = self.accelerator.num_processes, cfg["data"]["batch_size"]
+        if batch % world:
+            raise ValueError(f"data.batch_size {batch} is not divisible by the {world} processes")
+        self.local = batch // world
+        self.raw_model = model
+        self.loss_fn = _LOSSES[cfg["backbone"]]
+        self.log_file = self.out_dir / "log.jsonl"
+
+    def _schedule(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
+        t = self.cfg["train"]
+        total, warmup = t["steps"], t["warmup_steps"]
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / max(1, warmup)) *
+                                                 0.5 * (1 + math.cos(math.pi * min(s, total) / max(1, total))))
+
+    def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
+        """Train to ``train.steps`` (from the latest checkpoint when ``resume``); returns a summary."""
+        from tqdm.auto import tqdm
+
+        acc, t = self.accelerator, self.cfg["train"]
+        params = list(self.raw_model.parameters())
+        optimizer = torch.optim.AdamW(params, lr=t["lr"], weight_decay=t["weight_decay"])
+        schedule = self._schedule(optimizer)
+        start, history, seconds, skipped = 0, [], 0.0, 0
+        if resume:
+            path = latest_checkpoint(self.out_dir)
+            if path is None:
+                raise FileNotFoundError(f"--resume: no complete checkpoint in {self.out_dir}")
+            loaded = load_checkpoint(path, acc.process_index)
+            self.raw_model.load_state_dict(loaded["weights"])
+            optimizer.load_state_dict(loaded["optimizer"])
+            state = loaded["trainer_state"]
+            schedule.load_state_dict(state["scheduler"])
+            if loaded["rng"] is not None:
+                set_rng_state(loaded["rng"])
+            start, history, seconds, skipped = state["step"], state["history"], state["seconds"], state["skipped"]
+            if acc.is_main_process:
+                truncate_jsonl(self.log_file, "step", start)
+        model = acc.prepare(self.raw_model)
+        model.train()
+        began = time.perf_counter() - seconds
+        rank = acc.process_index
+        bar = tqdm(total=t["steps"], initial=start, desc=f"teacher {self.cfg['name']}", disable=not acc.is_main_process,
+                   dynamic_ncols=True)
+        for step in range(start, t["steps"]):
+            batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local))
+            batch = {k: v.to(acc.device) for k, v in batch.items()}
+            with acc.autocast():
+                outputs = _flatten(model(batch["images"]))
+                terms = self.loss_fn(outputs, batch, self.cfg["loss"])
+            acc.backward(terms["total"])
+            bad = float(not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params))
+            if acc.num_processes > 1:  # every process skips the same steps
+                bad = float(acc.reduce(torch.tensor(bad, device=acc.device), "max"))
+            finite = bad == 0
+            if finite:
+                if t["max_grad_norm"]:
+                    acc.clip_grad_norm_(params, t["max_grad_norm"])
+                optimizer.step()
+            else:  # a rare degenerate batch (e.g. an ill-conditioned SVD in Pi3's camera head): no update
+                skipped += 1
+            schedule.step()
+            optimizer.zero_grad(set_to_none=True)
+            values = torch.stack([v.detach().float() for v in terms.values()])
+            if acc.num_processes > 1:  # the loss of the whole batch, not of this process's part
+                values = acc.reduce(values, "mean")
+            record = dict(zip(terms, values.tolist()))
+            history = [*history[-49:], record]
+            bar.update(1)
+            bar.set_postfix({k: f"{v:.3f}" for k, v in record.items()})
+            if acc.is_main_process and (step + 1) % t["log_every"] == 0:
+                append_jsonl(self.log_file, {"step": step + 1, "views": batch["images"].shape[1],
+                                             "lr": schedule.get_last_lr()[0], "time": time.perf_counter() - began,
+                                             **record})
+            if (step + 1) % t["checkpoint_every"] == 0 or step + 1 == t["steps"]:
+                state = {"step": step + 1, "history": history, "seconds": time.perf_counter() - began,
+                         "skipped": skipped, "scheduler": schedule.state_dict()}
+                self._checkpoint(step + 1, optimizer, state)
+            if on_step is not None:
+                on_step(step + 1)
+        bar.close()
+        self.raw_model.eval()
+        losses = {k: sum(h[k] for h in history) / len(history) for k in history[-1]} if history else {}
+        return {"steps": t["steps"], "seconds": time.perf_counter() - began, "skipped_steps": skipped,
+                "final_losses": losses, "processes": acc.num_processes}
+
+    def _checkpoint(self, step: int, optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+        from accelerate.utils import gather_object
+
+        acc = self.accelerator
+        rngs = gather_object([rng_state()]) if acc.num_processes > 1 else [rng_state()]
+        if acc.is_main_process:
+            save_checkpoint(self.out_dir, step, weights=self.raw_model.state_dict(), optimizer=optimizer,
+                            trainer_state=state, rng=dict(enumerate(rngs)), keep=self.cfg["train"]["keep_checkpoints"])
+        acc.wait_for_everyone()

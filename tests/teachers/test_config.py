@@ -1,0 +1,36 @@
+"""Teacher configurations are validated like recipes: every problem at once, with its dotted path."""
+
+import pytest
+
+from primeify.recipe import RecipeError
+from primeify.teachers.config import build_model, teacher_config
+
+
+def test_defaults_are_the_shipped_teachers_and_build():
+    cfg = teacher_config("pi3")
+    assert cfg["name"] == "pi3-s" and cfg["data"]["height"] % 14 == 0 and cfg["data"]["width"] % 14 == 0
+    model = build_model(teacher_config("vggt", ["model.embed_dim=32", "model.num_heads=2", "model.depth=1"]))
+    assert len(model.aggregator.global_blocks) == 1 and not model.training
+
+
+def test_every_problem_is_reported_at_once_with_the_closest_key():
+    with pytest.raises(RecipeError) as info:
+        teacher_config("vggt", ["model.embed_dmi=64", "data.height=100", "data.min_views=9", "data.max_views=4",
+                                "train.mixed_precision=fp8"])
+    errors = "\n".join(info.value.errors)
+    assert "model.embed_dmi: unknown key; did you mean 'model.embed_dim'?" in errors
+    assert "data.height: 100 is not a multiple of the patch size 14" in errors
+    assert "data.min_views: 9 is above data.max_views 4" in errors
+    assert "'fp8' is not allowed; allowed: 'no', 'bf16'" in errors
+
+
+def test_keys_of_the_other_architecture_are_refused():
+    with pytest.raises(RecipeError, match="model.encoder_depth: unknown key"):
+        teacher_config("vggt", ["model.encoder_depth=2"])
+
+
+def test_a_conflicting_backbone_is_an_error_not_an_override():
+    with pytest.raises(RecipeError, match="conflicts with --backbone vggt"):
+        teacher_config("vggt", ["backbone=pi3"])
+    with pytest.raises(RecipeError, match="has no teacher configuration; allowed: vggt, pi3"):
+        teacher_config("da3")

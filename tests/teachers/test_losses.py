@@ -1,0 +1,91 @@
+"""Teacher losses: a perfect prediction scores zero, and each loss has the invariances it claims."""
+
+import math
+
+import pytest
+import torch
+from torch.testing import assert_close
+
+from primeify.data.synthetic import SyntheticScenes
+from primeify.evaluate.poses import extri_intri_to_pose_encoding, to_homogeneous
+from primeify.teachers.losses import normalise_scene, pi3_loss, vggt_loss
+
+VGGT_WEIGHTS = {"camera": 1.0, "depth": 1.0, "points": 1.0, "gradient": 1.0, "conf_alpha": 0.2}
+PI3_WEIGHTS = {"camera": 1.0, "points": 1.0, "conf": 0.1, "gradient": 1.0}
+
+
+@pytest.fixture(scope="module")
+def batch():
+    scenes = SyntheticScenes(2, 3, 28, 42, seed=5)
+    samples = [scenes[i] for i in range(2)]
+    keys = ("images", "depth", "world_points", "valid", "intrinsics", "extrinsics")
+    return {k: torch.stack([s[k] for s in samples]) for k in keys}
+
+
+def test_normalised_scene_starts_at_the_first_camera_with_unit_mean_distance(batch):
+    gt = normalise_scene(batch)
+    assert_close(gt["extrinsics"][:, 0], torch.eye(3, 4).expand(2, 3, 4), atol=1e-5, rtol=0)
+    valid = batch["valid"]
+    for b in range(2):
+        assert gt["points"][b][valid[b]].norm(dim=-1).mean().item() == pytest.approx(1.0, abs=1e-5)
+    # the same points seen from each camera: local = R_i' X' + t_i', and depth is its z
+    ext = gt["extrinsics"]
+    local = torch.einsum("bsij,bshwj->bshwi", ext[..., :3], gt["points"]) + ext[:, :, None, None, :, 3]
+    assert_close(local[valid], gt["local_points"][valid], atol=1e-4, rtol=0)
+    assert_close(gt["local_points"][..., 2][valid], gt["depth"][valid], atol=1e-4, rtol=0)
+
+
+def _perfect_vggt(batch, gt):
+    pose = extri_intri_to_pose_encoding(gt["extrinsics"], batch["intrinsics"], (28, 42))
+    ones = torch.ones_like(gt["depth"])
+    return {**{f"pose_enc_list.{i}": pose for i in range(4)}, "pose_enc": pose, "depth": gt["depth"][..., None],
+            "depth_conf": ones, "world_points": gt["points"], "world_points_conf": ones}
+
+
+def test_vggt_loss_of_the_truth_is_zero_and_grows_with_an_error(batch):
+    gt = normalise_scene(batch)
+    perfect = _perfect_vggt(batch, gt)
+    terms = vggt_loss(perfect, batch, VGGT_WEIGHTS)
+    for key in ("camera", "depth", "points", "total"):
+        assert terms[key].item() == pytest.approx(0.0, abs=1e-5), key  # conf 1: log c = 0
+    worse = dict(perfect, depth=perfect["depth"] * 1.1)
+    assert vggt_loss(worse, batch, VGGT_WEIGHTS)["depth"] > 0.01
+
+
+def test_vggt_confidence_weighting_is_c_err_minus_alpha_log_c(batch):
+    gt = normalise_scene(batch)
+    out = dict(_perfect_vggt(batch, gt), depth_conf=torch.full_like(gt["depth"], math.e))
+    # zero error everywhere: only -alpha * log(c) = -0.2 remains
+    assert vggt_loss(out, batch, VGGT_WEIGHTS)["depth"].item() == pytest.approx(-0.2, abs=1e-5)
+
+
+def _c2w(batch, gt):
+    return torch.linalg.inv(to_homogeneous(gt["extrinsics"]))
+
+
+def test_pi3_loss_is_blind_to_global_scale_and_frame(batch):
+    gt = normalise_scene(batch)
+    angle = torch.tensor(0.7)
+    rot = torch.tensor([[angle.cos(), 0, angle.sin()], [0, 1, 0], [-angle.sin(), 0, angle.cos()]])
+    frame = torch.eye(4)
+    frame[:3, :3], frame[:3, 3] = rot, torch.tensor([0.3, -1.0, 2.0])
+    c2w = frame @ _c2w(batch, gt)  # the same cameras in another world frame
+    big = 1e3 * torch.ones(*gt["depth"].shape, 1)  # confident logits: "good" everywhere
+    out = {"local_points": gt["local_points"], "camera_poses": c2w, "conf": big}
+    terms = pi3_loss(out, batch, PI3_WEIGHTS)
+    assert terms["camera"].item() == pytest.approx(0.0, abs=1e-5)
+    assert terms["points"].item() == pytest.approx(0.0, abs=1e-5) and terms["conf"].item() < 1e-6
+    scaled = dict(out, local_points=gt["local_points"] * 3.0)  # any scale fits ...
+    assert pi3_loss(scaled, batch, PI3_WEIGHTS)["points"].item() == pytest.approx(0.1 * math.log(3.0) ** 2, rel=1e-3)
+    # ... but for the small log-scale penalty (0.1 log^2 3), and translations are read at that scale
+    assert pi3_loss(scaled, batch, PI3_WEIGHTS)["camera"].item() > 0.01
+
+
+def test_losses_average_per_sample_so_a_split_batch_gives_the_same_loss(batch):
+    gt = normalise_scene(batch)
+    out = _perfect_vggt(batch, gt)
+    out = {k: v * 1.05 + 0.01 for k, v in out.items()}
+    whole = vggt_loss(out, batch, VGGT_WEIGHTS)["total"]
+    halves = [vggt_loss({k: v[i:i + 1] for k, v in out.items()}, {k: v[i:i + 1] for k, v in batch.items()},
+                        VGGT_WEIGHTS)["total"] for i in range(2)]
+    assert_close(whole, (halves[0] + halves[1]) / 2, atol=1e-5, rtol=1e-5)

@@ -1,0 +1,90 @@
+"""`primeify teacher train` end to end in subprocesses: a run, SIGKILL and resume, two processes, refusals."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+from torch.testing import assert_close
+
+from primeify.cli import main
+
+TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
+        "data.min_views=2", "data.max_views=3", "data.held_out_scenes=1", "train.warmup_steps=2",
+        "train.checkpoint_every=2", "train.log_every=1"]
+COMMAND = [sys.executable, "-m", "primeify", "teacher", "train", "--backbone", "vggt"]
+
+
+def train(out, *extra, launcher=COMMAND):
+    result = subprocess.run([*launcher, "--out", str(out), *TINY, *extra], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def final_weights(out, steps):
+    return load_file(Path(out) / "train" / f"checkpoint-{steps}" / "weights.safetensors")
+
+
+def assert_same(a, b, atol=0.0):
+    assert a.keys() == b.keys() and a
+    for key in a:
+        assert_close(a[key], b[key], atol=atol, rtol=0, msg=key)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("teacher")
+    result = train(out, "train.steps=24")
+    return out, result
+
+
+def test_a_run_writes_weights_card_config_and_log(reference):
+    out, result = reference
+    for name in ("model.safetensors", "card.json", "teacher.yaml", "train/log.jsonl"):
+        assert (out / name).is_file(), name
+    assert "teacher written to" in result.stdout and "held-out synthetic scenes" in result.stdout
+    lines = (out / "train" / "log.jsonl").read_text().splitlines()
+    assert len(lines) == 24
+
+
+def test_resume_after_sigkill_gives_the_same_weights_and_logs_each_step_once(reference, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*COMMAND, "--out", str(out), *TINY, "train.steps=24"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (out / "train" / "checkpoint-4" / "trainer_state.json").exists():
+        assert proc.poll() is None and time.time() < deadline, "the run ended before its checkpoint"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "model.safetensors").exists()
+    train(out, "--resume")  # the saved configuration, no overrides needed
+    assert_same(final_weights(out, 24), final_weights(reference[0], 24))
+    assert (out / "model.safetensors").read_bytes() == (reference[0] / "model.safetensors").read_bytes()
+    assert len((out / "train" / "log.jsonl").read_text().splitlines()) == 24
+
+
+def test_two_gloo_processes_give_the_weights_of_one(reference, tmp_path):
+    torchrun = str(Path(sys.executable).parent / "torchrun")
+    launcher = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "primeify", "teacher", "train",
+                "--backbone", "vggt"]
+    train(tmp_path / "two", "train.steps=24", launcher=launcher)
+    card = (tmp_path / "two" / "card.json").read_text()
+    assert '"processes": 2' in card  # really one run on two processes
+    assert_same(final_weights(tmp_path / "two", 24), final_weights(reference[0], 24), atol=1e-5)
+
+
+def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
+    out = reference[0]
+    assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", "train.lr=0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "train.lr (run: 0.0005, given: 0.1)" in err and "keeps its saved configuration" in err
+
+
+def test_a_second_run_into_the_same_folder_is_refused(reference, capsys):
+    assert main(["teacher", "train", "--backbone", "vggt", "--out", str(reference[0]), *TINY]) == 2
+    assert "already holds a teacher run" in capsys.readouterr().err and (reference[0] / "card.json").is_file()
