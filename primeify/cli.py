@@ -189,7 +189,7 @@ def _eval(args: argparse.Namespace) -> int:
         size = (args.height or default[0], args.width or default[1])
         dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
     samples = (_with_matching_truth(dataset[i]) for i in range(min(args.samples, len(dataset))))
-    report = evaluate(adapter, model, samples, align=args.align, device=args.device)
+    report = evaluate(adapter, model, samples, align=args.align, icp=args.icp, device=args.device)
     report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes",
                   teacher=teacher["description"])
     print(json.dumps(report, indent=2) if args.json else format_evaluation(report))
@@ -320,6 +320,7 @@ def _build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--align", choices=["frame", "sequence"], default="frame", help="median depth scale per frame or sequence")
+    evaluate.add_argument("--icp", type=int, default=0, help="ICP iterations refining the point-cloud alignment")
     evaluate.add_argument("--seed", type=int, default=1234, help="of the sampled scenes (not the training ones)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--json", action="store_true")

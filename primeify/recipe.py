@@ -83,7 +83,8 @@ SCHEMA: dict[str, Any] = {
     },
     "distill": {
         "seed": Field(int, 67),
-        "mixed_precision": Field(str, "auto", choices=("auto", "no", "bf16", "fp16")),
+        # fp16 would need a loss scaler stepping the optimizer; bf16 needs none (and is what GPUs train in)
+        "mixed_precision": Field(str, "auto", choices=("auto", "no", "bf16")),
         "checkpoint_every": Field(int, 50, minimum=1),
         "keep_checkpoints": Field(int, 2, minimum=1),
         "log_every": Field(int, 1, minimum=1),

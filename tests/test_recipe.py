@@ -63,3 +63,8 @@ def test_a_folder_named_like_a_recipe_does_not_shadow_it(tmp_path, monkeypatch):
     (tmp_path / "demo").mkdir()  # e.g. the output of a previous demo run
     monkeypatch.chdir(tmp_path)
     assert load_recipe("demo")["data"]["source"] == "synthetic"
+
+
+def test_fp16_is_refused_since_its_loss_scaling_would_have_to_step_the_optimizer():
+    with pytest.raises(RecipeError, match="distill.mixed_precision: 'fp16' is not allowed; allowed: 'auto', 'no', 'bf16'"):
+        load_recipe("vggt", ["distill.mixed_precision=fp16"])

@@ -152,6 +152,7 @@ class Distiller:
     # -- the loop ----------------------------------------------------------------------------------
     def fit(self, resume: str | Path | None = None) -> list[StageSummary]:
         """Run both stages (from ``resume``: a checkpoint folder, or "latest"); returns per-stage summaries."""
+        was_training = self.raw_model.training
         state = self._resume_state(resume)
         if state:
             self._load_weights(state["_loaded"]["weights"])
@@ -160,6 +161,7 @@ class Distiller:
             summaries.append(self._run_stage(stage, state if state.get("stage") == stage else {}, summaries))
         self.accelerator.wait_for_everyone()
         set_policy(self.raw_model, "exact")
+        self.raw_model.train(was_training)  # the stages put routers and surrogates in train mode (dropout)
         return summaries
 
     def _resume_state(self, resume: str | Path | None) -> dict[str, Any]:

@@ -331,23 +331,25 @@ def voxel_downsample(points: Tensor, voxel_size: float) -> Tensor:
 
 
 def pointcloud_metrics(pred_points: Tensor, gt_points: Tensor, mask: Tensor | None = None, align: bool = True,
-                       voxel_size: float | None = None, budget_bytes: int = 256 * _MIB) -> dict[str, Tensor]:
+                       voxel_size: float | None = None, icp: int = 0, budget_bytes: int = 256 * _MIB) -> dict[str, Tensor]:
     """Accuracy, completeness and Chamfer distance of a predicted point map against ground truth.
 
     Valid pixels (``mask`` and finite in both maps) give pixel-aligned correspondences. With
-    ``align``, the Umeyama similarity fitted on them maps the predicted points onto the GT frame.
-    Then, optionally after :func:`voxel_downsample` of both clouds:
+    ``align``, the Umeyama similarity fitted on them maps the predicted points onto the GT frame;
+    ``icp`` more iterations then refit it on nearest-neighbour correspondences (point-to-point ICP,
+    as the multi-view reconstruction evaluations of Pi3 and VGGT refine it). Then, optionally after
+    :func:`voxel_downsample` of both clouds:
 
-    * ``acc``: mean distance from each predicted point to its nearest GT point;
-    * ``comp``: mean distance from each GT point to its nearest predicted point;
-    * ``chamfer``: ``(acc + comp) / 2``;
-    * ``cd_sum``: ``acc + comp``, the "summed Chamfer distance" (CD) of the VGGT-Prime tables.
+    * ``acc`` / ``acc_median``: mean / median distance from each predicted point to its nearest GT point;
+    * ``comp`` / ``comp_median``: the same from each GT point to its nearest predicted point;
+    * ``cd``: ``acc + comp``, the Chamfer distance (CD) of the VGGT-Prime tables.
 
     Args:
         pred_points, gt_points: ``(S, H, W, 3)`` predicted and ground-truth world points.
         mask: optional ``(S, H, W)`` bool validity.
         align: fit and apply the similarity transform first.
         voxel_size: downsample both clouds to this voxel side before scoring.
+        icp: ICP refinement iterations after the alignment (0: none).
         budget_bytes: memory per nearest-neighbour block, see :func:`nearest_neighbor`.
 
     Returns:
@@ -360,11 +362,15 @@ def pointcloud_metrics(pred_points: Tensor, gt_points: Tensor, mask: Tensor | No
     if align:
         scale, rot, trans = umeyama(pred, gt)
         pred = scale * pred @ rot.T + trans
+        for _ in range(icp):
+            index = nearest_neighbor(pred, gt, budget_bytes)[1]
+            scale, rot, trans = umeyama(pred, gt[index])
+            pred = scale * pred @ rot.T + trans
     if voxel_size is not None:
         pred, gt = voxel_downsample(pred, voxel_size), voxel_downsample(gt, voxel_size)
-    acc = nearest_neighbor(pred, gt, budget_bytes)[0].mean()
-    comp = nearest_neighbor(gt, pred, budget_bytes)[0].mean()
-    return {"acc": acc, "comp": comp, "chamfer": (acc + comp) / 2, "cd_sum": acc + comp}
+    to_gt, to_pred = nearest_neighbor(pred, gt, budget_bytes)[0], nearest_neighbor(gt, pred, budget_bytes)[0]
+    acc, comp = to_gt.mean(), to_pred.mean()
+    return {"acc": acc, "comp": comp, "acc_median": to_gt.median(), "comp_median": to_pred.median(), "cd": acc + comp}
 
 
 # ---------------------------------------------------------------- token fidelity

@@ -6,7 +6,8 @@ function), the Prime model the ``routed`` one, on the same samples. Reported, av
 - fidelity: each wrapped layer's output (cosine, relative error), each output tensor (relative
   error), and depth / pose / point metrics of the Prime predictions with the teacher's as truth;
 - ground truth, where a sample has it (synthetic scenes always do): depth AbsRel and delta<1.25
-  (median-aligned), RRA/RTA/AUC@30, accuracy / completeness / Chamfer after Umeyama alignment,
+  (median-aligned), RRA/RTA/AUC@30, accuracy / completeness (means and medians) and the Chamfer distance
+  CD = acc + comp after Umeyama alignment,
   for teacher and Prime side by side;
 - the routing mix per layer.
 """
@@ -25,7 +26,8 @@ from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fide
 __all__ = ["evaluate", "format_evaluation"]
 
 
-def _geometry_metrics(pred: dict[str, Tensor], truth: dict[str, Tensor], valid: Tensor | None, align: str) -> dict[str, float]:
+def _geometry_metrics(pred: dict[str, Tensor], truth: dict[str, Tensor], valid: Tensor | None, align: str,
+                      icp: int = 0) -> dict[str, float]:
     """Depth, pose and point metrics of one sample (batch of 1) of predictions against ``truth``."""
     out: dict[str, float] = {}
     depth_valid = valid if valid is not None else truth["depth"] > 0
@@ -34,8 +36,8 @@ def _geometry_metrics(pred: dict[str, Tensor], truth: dict[str, Tensor], valid: 
     if truth["extrinsics"].shape[1] > 1:
         p = pose_metrics(pred["extrinsics"][0], truth["extrinsics"][0])
         out.update({k: float(v) for k, v in p.items()})
-    c = pointcloud_metrics(pred["points"][0], truth["points"][0], depth_valid[0])
-    out.update(acc=float(c["acc"]), comp=float(c["comp"]), chamfer=float(c["chamfer"]))
+    c = pointcloud_metrics(pred["points"][0], truth["points"][0], depth_valid[0], icp=icp)
+    out.update({k: float(v) for k, v in c.items()})
     return out
 
 
@@ -45,7 +47,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame",
+def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame", icp: int = 0,
              device: str = "cpu", progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Evaluate a wrapped model (its routers trained) sample by sample (each ``images`` (S, 3, H, W))."""
     layers = prime_layers(model)
@@ -72,14 +74,14 @@ def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], 
             output_rows.append({k: float((prime[k] - v).norm() / v.norm().clamp_min(1e-12))
                                 for k, v in teacher.items() if v.is_floating_point() and k != "images"})
             g_teacher, g_prime = adapter.geometry(teacher, H, W), adapter.geometry(prime, H, W)
-            fidelity_rows.append(_geometry_metrics(g_prime, g_teacher, None, align))
+            fidelity_rows.append(_geometry_metrics(g_prime, g_teacher, None, align, icp))
             if "depth" in sample and "extrinsics" in sample:
                 truth = {"depth": sample["depth"].unsqueeze(0).to(device),
                          "extrinsics": sample["extrinsics"].unsqueeze(0).to(device),
                          "points": sample["world_points"].unsqueeze(0).to(device)}
                 valid = sample["valid"].unsqueeze(0).to(device) if "valid" in sample else None
-                teacher_gt.append(_geometry_metrics(g_teacher, truth, valid, align))
-                prime_gt.append(_geometry_metrics(g_prime, truth, valid, align))
+                teacher_gt.append(_geometry_metrics(g_teacher, truth, valid, align, icp))
+                prime_gt.append(_geometry_metrics(g_prime, truth, valid, align, icp))
             if progress is not None:
                 progress(n + 1)
     finally:

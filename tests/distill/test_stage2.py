@@ -30,3 +30,16 @@ def test_stage2_tunes_exact_projections_only_when_asked(tmp_path, train_projecti
     assert (changed & projections == projections) if train_projections else not (changed & projections)
     assert not changed - projections - {n for n in before if ".router." in n or ".surrogate." in n}
     assert all(layer.policy.name == "exact" for layer in primeify.prime_layers(model).values())
+
+
+def test_after_fit_the_new_modules_are_back_in_eval_mode_and_routing_is_deterministic(tmp_path):
+    torch.manual_seed(0)
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.5})
+    recipe = validate_recipe({"backbone": "generic", "distill": {
+        "checkpoint_every": 100, "stage1": {"epochs": 1}, "stage2": {"epochs": 1}}})
+    Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
+    assert not any(m.training for m in model.modules())  # surrogate dropout off in held-out reports
+    primeify.set_policy(model, "fixed", fractions=(0.0, 1.0, 0.0))  # every head through the surrogate
+    x = tokens_dataset(1)[0]["images"][None]
+    with torch.no_grad():
+        assert torch.equal(model(x), model(x))

@@ -280,8 +280,21 @@ def test_chamfer_of_itself_zero_and_of_shifted_grid_the_shift():
     same = pointcloud_metrics(grid, grid)
     assert max(v.item() for v in same.values()) < 1e-9
     shifted = pointcloud_metrics(grid + torch.tensor([0.3, 0, 0], dtype=torch.float64), grid, align=False)
-    for key, expected in {"acc": 0.3, "comp": 0.3, "chamfer": 0.3, "cd_sum": 0.6}.items():
-        assert shifted[key].item() == pytest.approx(expected, abs=1e-12)
+    expected = {"acc": 0.3, "comp": 0.3, "acc_median": 0.3, "comp_median": 0.3, "cd": 0.6}
+    assert set(shifted) == set(expected)  # the paper's CD is acc + comp; no ambiguous "chamfer"
+    for key, value in expected.items():
+        assert shifted[key].item() == pytest.approx(value, abs=1e-12)
+
+
+def test_icp_refines_an_alignment_that_pixel_correspondences_get_slightly_wrong():
+    axis = torch.linspace(0, 3, 30, dtype=torch.float64)
+    y, x = torch.meshgrid(axis, axis, indexing="ij")
+    gt = torch.stack([x, y, 0.3 * torch.sin(x) * torch.cos(y)], dim=-1)[None]  # (1, 30, 30, 3) a smooth surface
+    pred = gt.clone()
+    pred[:, :, 0::2], pred[:, :, 1::2] = gt[:, :, 1::2], gt[:, :, 0::2]  # neighbouring columns swapped: same cloud
+    coarse, refined = pointcloud_metrics(pred, gt), pointcloud_metrics(pred, gt, icp=3)
+    assert coarse["acc_median"] > 1e-3  # the swapped pairs shrink the similarity fit
+    assert refined["acc_median"] < 1e-9 and refined["cd"] < 1e-9
 
 
 def test_pointcloud_alignment_undoes_a_similarity_and_respects_mask():

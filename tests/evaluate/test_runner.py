@@ -60,7 +60,7 @@ def test_eval_command_on_a_demo_artifact(tmp_path, capsys):
                  "--height", "28", "--width", "28", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["samples"] == 2 and sum(report["routing"]["mix"].values()) == pytest.approx(1.0)
-    assert set(report["ground_truth"]["prime"]) >= {"abs_rel", "delta", "rra@30", "auc@30", "chamfer"}
+    assert set(report["ground_truth"]["prime"]) >= {"abs_rel", "delta", "rra@30", "auc@30", "cd", "acc_median"}
     adapter = get_adapter("pi3")
     assert list(report["layer_fidelity"]) == adapter.targets(resolve_teacher(adapter)[0])  # the shipped teacher's
 
