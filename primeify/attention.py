@@ -100,7 +100,8 @@ class PrimeAttention(nn.Module):
         short = N < self.config.min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             y = self._attention(q, k, v, mask).transpose(1, 2)  # (B, N, H, d)
-            self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), None)
+            s = self.router(q, k)[1] if getattr(self.policy, "observe", False) else None  # (B, H)
+            self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
         elif isinstance(self.policy, DistillPolicy):
             self._check_routable(mask)
             out, s = self._distill(q, k, v, self.policy)

@@ -59,8 +59,12 @@ def _batches(dataset: Dataset, batch_size: int) -> Any:
 def calibrate_thresholds(model: nn.Module, forward: Callable, dataset: Dataset, batch_size: int,
                          exact_fraction: float, mean_fraction: float) -> tuple[float, float]:
     """Global thresholds that send about ``exact_fraction`` of the held-out (sample, layer, head)
-    saliencies to exact attention and ``mean_fraction`` to mean pooling."""
-    set_policy(model, "fixed", fractions=(1.0, 0.0, 0.0))  # any forward that computes saliencies
+    saliencies to exact attention and ``mean_fraction`` to mean pooling.
+
+    The saliencies are the routers' on the teacher's own hidden states: every layer runs exact
+    attention (``exact`` with ``observe``), as the distilled routers saw them in training.
+    """
+    set_policy(model, "exact", observe=True)
     layers = list(prime_layers(model).values())
     saliencies = []
     device = next(model.parameters()).device
@@ -141,6 +145,8 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     else:
         log(f"teacher: {teacher['description']}")
     train, val, skipped = build_datasets(adapter, cfg["data"], seed)
+    if cfg["export"]["thresholds"] == "calibrate" and val is None:
+        raise ValueError("export.thresholds=calibrate needs held-out samples: set data.val_samples > 0")
     existing = _check_out(out, resume, overwrite)  # on every process, before any of them writes
     processes = PartialState(cpu=not torch.cuda.is_available())  # cpu=True: torchrun on CPUs means gloo
     if processes.is_main_process:  # only after every input has been checked
@@ -155,23 +161,25 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
 
     from .distill.trainer import Distiller
 
+    export_cfg = cfg["export"]
+
+    def before_stage(stage: str) -> None:  # stage 2 trains its soft gates at the thresholds that will be exported
+        if stage == "stage2" and export_cfg["thresholds"] == "calibrate":
+            tau = calibrate_thresholds(model, adapter.forward, val, cfg["data"]["batch_size"],
+                                       export_cfg["exact_fraction"], export_cfg["mean_fraction"])
+            for layer in prime_layers(model).values():
+                layer.config.tau_low, layer.config.tau_high = tau
+
     distiller = Distiller(model, adapter.forward, train, cfg["distill"], out / "train", batch_size=cfg["data"]["batch_size"])
-    stages = distiller.fit(resume="latest" if resume else None)
+    stages = distiller.fit(resume="latest" if resume else None, before_stage=before_stage)
     summary: dict[str, Any] = {"backbone": backbone, "demo": demo, "teacher": teacher,
                                "train_samples": len(train),
                                "held_out_samples": len(val) if val is not None else 0, "skipped_images": skipped,
                                "stages": [vars(s) for s in stages]}
     if not distiller.accelerator.is_main_process:
         return summary
-    export_cfg = cfg["export"]
-    tau = (export_cfg["tau_low"], export_cfg["tau_high"])
-    if export_cfg["thresholds"] == "calibrate":
-        if val is None:
-            raise ValueError("export.thresholds=calibrate needs held-out samples: set data.val_samples > 0")
-        tau = calibrate_thresholds(model, adapter.forward, val, cfg["data"]["batch_size"],
-                                   export_cfg["exact_fraction"], export_cfg["mean_fraction"])
-    for layer in prime_layers(model).values():
-        layer.config.tau_low, layer.config.tau_high = tau
+    first = next(iter(prime_layers(model).values())).config  # one global pair: fixed, or calibrated before stage 2
+    tau = (first.tau_low, first.tau_high)
     summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": tau[0], "tau_high": tau[1]}
     if val is not None:
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])

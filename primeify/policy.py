@@ -1,6 +1,7 @@
 """Routing policies: how saliencies s (B, H) become one compute mode per (sample, head).
 
-- ``exact``: every head runs exact softmax attention; the wrapped model is the original one.
+- ``exact``: every head runs exact softmax attention; the wrapped model is the original one
+  (``observe=True`` also records the routers' saliencies, for calibration).
 - ``routed``: the paper's thresholds, ``s >= tau_high`` exact, ``tau_low < s < tau_high``
   surrogate, ``s <= tau_low`` mean pooling. Each sample of a batch is routed on its own.
 - ``soft``: training-time mixture of all three modes (see `SoftPolicy.weights`).
@@ -44,6 +45,10 @@ MODE_NAMES = ("mean", "surrogate", "exact")
 
 @dataclass(frozen=True)
 class ExactPolicy:
+    """Every head exact. With ``observe`` the routers run beside it and their saliencies are kept
+    (``last_saliency``), so thresholds can be calibrated on the teacher's own hidden states."""
+
+    observe: bool = False
     name: ClassVar[str] = "exact"
 
 
@@ -163,7 +168,8 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
         defaults = {"tau_low": config.tau_low, "tau_high": config.tau_high}
     if policy == "soft":
         defaults["temperature"] = config.soft_temperature
-    allowed = set(defaults) | {"fixed": {"fractions"}, "distill": {"peak_weight", "cos_weight"}}.get(policy, set())
+    allowed = set(defaults) | {"fixed": {"fractions"}, "distill": {"peak_weight", "cos_weight"},
+                               "exact": {"observe"}}.get(policy, set())
     unknown = sorted(set(kwargs) - allowed)
     if unknown:
         raise TypeError(f"policy {policy!r} takes {sorted(allowed) or 'no options'}, got unknown {unknown}")

@@ -150,14 +150,25 @@ class Distiller:
         return params
 
     # -- the loop ----------------------------------------------------------------------------------
-    def fit(self, resume: str | Path | None = None) -> list[StageSummary]:
-        """Run both stages (from ``resume``: a checkpoint folder, or "latest"); returns per-stage summaries."""
+    def fit(self, resume: str | Path | None = None, before_stage: Callable[[str], None] | None = None) -> list[StageSummary]:
+        """Run both stages (from ``resume``: a checkpoint folder, or "latest"); returns per-stage summaries.
+
+        ``before_stage(name)`` runs right before each stage starts (not when a run resumes inside it), e.g.
+        to calibrate thresholds after stage 1 so that stage 2 trains at the exported ones. Checkpoints keep
+        every layer's thresholds, so a resumed run continues with the ones it had.
+        """
         was_training = self.raw_model.training
         state = self._resume_state(resume)
         if state:
             self._load_weights(state["_loaded"]["weights"])
+            for path, (low, high) in state.get("thresholds", {}).items():  # as they were when it was saved
+                layer = prime_layers(self.raw_model)[path]
+                layer.config.tau_low, layer.config.tau_high = low, high
         summaries = [StageSummary(**s) for s in state.get("done", [])]
         for stage in STAGES[len(summaries):]:
+            inside = state.get("stage") == stage and state.get("stage_step", 0) > 0
+            if before_stage is not None and not inside:
+                before_stage(stage)
             summaries.append(self._run_stage(stage, state if state.get("stage") == stage else {}, summaries))
         self.accelerator.wait_for_everyone()
         set_policy(self.raw_model, "exact")
@@ -250,7 +261,8 @@ class Distiller:
                 summary = _summarise(stage, step + 1, history, time.perf_counter() - began)
                 state = {"stage": stage, "stage_step": step + 1, "global_step": global_step, "history": history,
                          "seconds": summary.seconds, "scheduler": schedule.state_dict(),
-                         "done": [vars(d) for d in done]}
+                         "done": [vars(d) for d in done],
+                         "thresholds": {p: [la.config.tau_low, la.config.tau_high] for p, la in layers.items()}}
                 if step + 1 == total:  # a finished stage resumes at the start of the next one
                     state.update(stage=_next_stage(stage), stage_step=0, history=[], seconds=0.0,
                                  done=[*state["done"], vars(summary)])
