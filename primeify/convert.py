@@ -25,13 +25,14 @@ from .recipe import dump_recipe, load_recipe
 from .surgery import min_tokens_set_to, prime_layers, routing_report, set_policy, wrap
 from .teachers.source import resolve_teacher
 
-__all__ = ["convert", "format_summary", "build_datasets", "calibrate_thresholds", "held_out_report"]
+__all__ = ["convert", "format_summary", "build_datasets", "held_out_split", "calibrate_thresholds", "held_out_report"]
 
 RUN_FILES = ("recipe.yaml", "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
 
 
-def build_datasets(adapter: Any, data: dict[str, Any], seed: int) -> tuple[Dataset, Dataset | None, list[str]]:
-    """(train, held-out, skipped files) from the recipe's ``data`` section."""
+def build_datasets(adapter: Any, data: dict[str, Any], seed: int,
+                   log: Callable[[str], None] = print) -> tuple[Dataset, Dataset | None, list[str]]:
+    """(train, held-out, skipped files) from the recipe's ``data`` section; held-out scenes are never trained on."""
     if data["source"] == "synthetic":
         from .data.synthetic import SyntheticScenes
 
@@ -44,10 +45,35 @@ def build_datasets(adapter: Any, data: dict[str, Any], seed: int) -> tuple[Datas
 
     full = ImageSequences(data["path"], data["views"], sampling=data["sampling"], stride=data["stride"], seed=seed,
                           preprocess=adapter.preprocess)
-    n_val = min(data["val_samples"], len(full) - 1)
-    train = Subset(full, range(len(full) - n_val))
-    val = Subset(full, range(len(full) - n_val, len(full))) if n_val > 0 else None
-    return train, val, [str(p) for p in full.skipped]
+    train_idx, val_idx = held_out_split(full.samples, data["val_samples"], log)
+    return Subset(full, train_idx), Subset(full, val_idx) if val_idx else None, [str(p) for p in full.skipped]
+
+
+def held_out_split(samples: Sequence[tuple[int, Sequence[int]]], count: int,
+                   log: Callable[[str], None] = print) -> tuple[list[int], list[int]]:
+    """(train, held-out) sample indices with no scene in both: whole scenes are held out, from the last
+    one on, until ``count`` samples are reached (at most ``count`` are used); one scene always trains.
+
+    ``samples`` are (scene index, frame indices) pairs. With a single scene no split is scene-disjoint:
+    the held-out samples are then its last ``count`` samples and the training samples share no frame with
+    them, and a note says so.
+    """
+    if count <= 0:
+        return list(range(len(samples))), []
+    scenes = sorted({scene for scene, _ in samples})
+    if len(scenes) > 1:
+        held: set[int] = set()
+        for scene in reversed(scenes[1:]):
+            if sum(1 for s, _ in samples if s in held) >= count:
+                break
+            held.add(scene)
+        val = [i for i, (s, _) in enumerate(samples) if s in held][:count]
+        return [i for i, (s, _) in enumerate(samples) if s not in held], val
+    val = list(range(max(1, len(samples) - count), len(samples)))
+    frames = {f for i in val for f in samples[i][1]}
+    log(f"note: the data is one scene, so the {len(val)} held-out samples come from it too (frame-disjoint from "
+        "training, not scene-disjoint); give several scene folders for held-out figures on unseen scenes")
+    return [i for i in range(len(samples)) if i not in val and not frames & set(samples[i][1])], val
 
 
 def _batches(dataset: Dataset, batch_size: int) -> Any:
@@ -144,7 +170,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
         log(f"DEMONSTRATION: {teacher['description']}, on synthetic scenes (pass --weights and --data for a real run)")
     else:
         log(f"teacher: {teacher['description']}")
-    train, val, skipped = build_datasets(adapter, cfg["data"], seed)
+    train, val, skipped = build_datasets(adapter, cfg["data"], seed, log)
     if cfg["export"]["thresholds"] == "calibrate" and val is None:
         raise ValueError("export.thresholds=calibrate needs held-out samples: set data.val_samples > 0")
     existing = _check_out(out, resume, overwrite)  # on every process, before any of them writes

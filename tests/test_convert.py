@@ -123,3 +123,29 @@ def test_an_empty_data_folder_is_refused(tmp_path, capsys):
     assert main(["convert", "--backbone", "pi3", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
     assert "empty" in err and not (tmp_path / "run").exists()
+
+
+def test_held_out_folder_samples_come_from_scenes_never_trained_on(tmp_path):
+    from primeify.convert import build_datasets
+
+    data = tmp_path / "scenes"
+    for name in ("a", "b", "c"):
+        write_images(data / name, 4)
+    recipe = {"source": "folder", "path": str(data), "views": 2, "sampling": "stride", "stride": 1, "val_samples": 3}
+    train, val, _ = build_datasets(get_adapter("pi3"), recipe, seed=0)
+    train_scenes = {train[i]["scene_id"] for i in range(len(train))}
+    val_scenes = {val[i]["scene_id"] for i in range(len(val))}
+    assert len(val) == 3 and val_scenes == {"b", "c"} and train_scenes == {"a"}
+
+
+def test_one_scene_gives_frame_disjoint_held_out_samples_and_says_so(tmp_path):
+    from primeify.convert import build_datasets
+
+    write_images(tmp_path / "only", 9)
+    recipe = {"source": "folder", "path": str(tmp_path / "only"), "views": 3, "sampling": "stride", "stride": 1,
+              "val_samples": 1}
+    notes = []
+    train, val, _ = build_datasets(get_adapter("pi3"), recipe, seed=0, log=notes.append)
+    held = {p for p in val[0]["paths"]}
+    assert len(val) == 1 and len(train) == 2 and all(not held & set(train[i]["paths"]) for i in range(len(train)))
+    assert "not scene-disjoint" in notes[0]
