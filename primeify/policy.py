@@ -82,11 +82,14 @@ class SoftPolicy:
     Gating in log-saliency matches the thresholds' spread (s lies in [1/N, 1]). Because
     tau_low < tau_high, w_exact + w_mean < 1, so all three weights are positive and sum to 1, and
     as T -> 0 the mixture becomes the routed policy. All modes run for all heads: training cost.
+    With ``with_mean=False`` (the paper's stage 2) only surrogate and exact attention mix:
+    ``w_mean = 0``, ``w_sur = 1 - w_exact``; mean pooling then comes in at export, untrained.
     """
 
     tau_low: float = 0.01
     tau_high: float = 0.2
     temperature: float = 0.5
+    with_mean: bool = True
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
@@ -99,6 +102,8 @@ class SoftPolicy:
         u = saliency.clamp_min(1e-12).log()
         w_exact = torch.sigmoid((u - math.log(self.tau_high)) / self.temperature)
         w_mean = torch.sigmoid((math.log(max(self.tau_low, 1e-12)) - u) / self.temperature)
+        if not self.with_mean:
+            w_mean = torch.zeros_like(w_mean)
         return torch.stack([w_mean, 1.0 - w_exact - w_mean, w_exact], dim=-1)
 
     def assign(self, saliency: Tensor) -> Tensor:
@@ -167,7 +172,7 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
     if policy in ("routed", "soft"):
         defaults = {"tau_low": config.tau_low, "tau_high": config.tau_high}
     if policy == "soft":
-        defaults["temperature"] = config.soft_temperature
+        defaults.update(temperature=config.soft_temperature, with_mean=True)
     allowed = set(defaults) | {"fixed": {"fractions"}, "distill": {"peak_weight", "cos_weight"},
                                "exact": {"observe"}}.get(policy, set())
     unknown = sorted(set(kwargs) - allowed)

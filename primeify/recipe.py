@@ -92,6 +92,8 @@ SCHEMA: dict[str, Any] = {
         "stage2": {
             **_stage(1, 1e-4),
             "temperature": Field(float, 0.5, minimum=1e-6),
+            # the soft mixture: the paper's surrogate + exact (mean pooling added at export), or all three modes
+            "mix": Field(str, "surrogate_exact", choices=("surrogate_exact", "all")),
             "target": Field(str, "outputs", choices=("outputs", "layers", "both")),
             "train_exact_projections": Field(bool, False),
         },

@@ -46,6 +46,15 @@ def test_soft_weights_are_a_distribution_that_hardens_to_routed():
     assert float(sharp.max(-1).values.min()) > 0.999
 
 
+def test_the_papers_stage2_mix_has_no_mean_pooling():
+    s = torch.tensor([[0.001, 0.05, 0.5]])
+    both = SoftPolicy(0.01, 0.2, temperature=0.5, with_mean=False).weights(s)
+    three = SoftPolicy(0.01, 0.2, temperature=0.5).weights(s)
+    assert bool((both[..., MEAN] == 0).all()) and bool((three[..., MEAN] > 0).all())
+    torch.testing.assert_close(both[..., EXACT], three[..., EXACT])  # the exact gate is the same
+    torch.testing.assert_close(both.sum(-1), torch.ones(1, 3))
+
+
 def test_make_policy_errors_name_the_allowed_values():
     with pytest.raises(ValueError, match="allowed: exact, routed, soft, fixed"):
         make_policy("rooted")

@@ -128,7 +128,8 @@ class Distiller:
             set_policy(self.raw_model, "exact")
             with torch.no_grad():
                 teacher = self.forward_fn(model, images)
-            set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"])
+            set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"],
+                       with_mean=self.cfg["stage2"]["mix"] == "all")
             student = self.forward_fn(model, images)
         finally:
             for hook in hooks:
