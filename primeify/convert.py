@@ -211,7 +211,9 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])
     summary["seconds"] = time.perf_counter() - began
     set_policy(model, "routed")
-    export.save(model, out, summary=summary)
+    tuned = {k: v.detach().clone() for k, v in distiller.projections().items()}
+    with distiller.originals():  # fingerprinted on the original weights; the tuned projections ride along
+        export.save(model, out, summary=summary, tuned_base=tuned)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

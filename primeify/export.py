@@ -2,7 +2,8 @@
 
 A folder with ``primeify_config.json`` (format and primeify versions, backbone, target paths,
 hyperparameters, per-layer thresholds, a fingerprint of the base weights, a free-form summary)
-and ``primeify_model.safetensors`` (router and surrogate weights keyed ``<target>.<name>``).
+and ``primeify_model.safetensors`` (router and surrogate weights keyed ``<target>.<name>``, plus the
+projections of the base weights when distillation tuned them, ``<target>.base.qkv.weight`` ...).
 No pickles: JSON and safetensors only.
 """
 
@@ -45,8 +46,13 @@ def _fingerprint(layers: dict[str, PrimeAttention]) -> str:
     return digest.hexdigest()[:16]
 
 
-def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None = None) -> Path:
-    """Write the artifact of a wrapped model to the folder ``path`` (created; files replaced atomically)."""
+def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None = None,
+         tuned_base: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write the artifact of a wrapped model to the folder ``path`` (created; files replaced atomically).
+
+    ``tuned_base`` adds base weights that distillation tuned (``<target>.base.qkv.weight``, ...), while the
+    model holds the original ones: the fingerprint is of the original weights, which the artifact loads onto.
+    """
     from .surgery import _require_layers
 
     layers = _require_layers(model)
@@ -55,6 +61,11 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     out.mkdir(parents=True, exist_ok=True)
     tensors = {f"{p}.{name}": t.detach().to("cpu").contiguous()
                for p, layer in layers.items() for name, t in layer.prime_parameters().items()}
+    base = _base_parameters(layers)
+    for key, value in (tuned_base or {}).items():
+        if key not in base or base[key].shape != value.shape:
+            raise ArtifactError(f"tuned base weight {key!r} is not a base parameter of a wrapped layer of that shape")
+        tensors[key] = value.detach().to("cpu").contiguous()
     thresholds = {}
     for p, layer in layers.items():
         policy = layer.policy if isinstance(layer.policy, RoutedPolicy) else RoutedPolicy(layer.config.tau_low, layer.config.tau_high)
@@ -69,11 +80,16 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         "config": state.config.to_dict(),
         "thresholds": thresholds,
         "base_fingerprint": _fingerprint(layers),
+        "tuned_base": sorted(tuned_base or {}),
         "summary": summary or {},
     }
     _atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
     _atomic_write(out / CONFIG_NAME, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
     return out
+
+
+def _base_parameters(layers: dict[str, PrimeAttention]) -> dict[str, nn.Parameter]:
+    return {f"{p}.base.{name}": t for p, layer in layers.items() for name, t in layer.base.named_parameters()}
 
 
 def _atomic_write(target: Path, write: Any) -> None:
@@ -99,6 +115,7 @@ class Artifact:
     fingerprint: str
     tensors: dict[str, torch.Tensor]
     summary: dict[str, Any]
+    tuned_base: list[str]
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:
         """Raise `ArtifactError` unless the artifact fits these (not yet inserted) layers."""
@@ -109,6 +126,8 @@ class Artifact:
             extra = sorted(set(layers) - set(self.targets))
             raise ArtifactError(f"{self.path} targets do not match the model: in the artifact only {missing[:5]}, in the model only {extra[:5]}")
         expected = {f"{p}.{n}": t.shape for p, layer in layers.items() for n, t in layer.prime_parameters().items()}
+        base = _base_parameters(layers)
+        expected.update({k: base[k].shape for k in self.tuned_base if k in base})
         missing = sorted(set(expected) - set(self.tensors))
         unexpected = sorted(set(self.tensors) - set(expected))
         wrong = [k for k in expected if k in self.tensors and self.tensors[k].shape != expected[k]]
@@ -125,7 +144,10 @@ class Artifact:
             )
 
     def load_into(self, layers: dict[str, PrimeAttention]) -> None:
+        base = _base_parameters(layers)
         with torch.no_grad():
+            for key in self.tuned_base:  # projections that distillation tuned, onto the original weights
+                base[key].copy_(self.tensors[key])
             for p, layer in layers.items():
                 for name, param in layer.prime_parameters().items():
                     param.copy_(self.tensors[f"{p}.{name}"])
@@ -147,7 +169,7 @@ def read_artifact(path: str | Path) -> Artifact:
             raise ArtifactError(f"{config_file} has format version {version}; this primeify reads version {FORMAT_VERSION}")
         config = PrimeConfig.from_any(meta["config"])
         artifact = Artifact(folder, meta["backbone"], list(meta["targets"]), config, dict(meta["thresholds"]),
-                            meta["base_fingerprint"], {}, dict(meta.get("summary") or {}))
+                            meta["base_fingerprint"], {}, dict(meta.get("summary") or {}), list(meta.get("tuned_base", [])))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ArtifactError):
             raise

@@ -149,3 +149,17 @@ def test_one_scene_gives_frame_disjoint_held_out_samples_and_says_so(tmp_path):
     held = {p for p in val[0]["paths"]}
     assert len(val) == 1 and len(train) == 2 and all(not held & set(train[i]["paths"]) for i in range(len(train)))
     assert "not scene-disjoint" in notes[0]
+
+
+def test_an_artifact_with_tuned_projections_loads_onto_the_original_weights(tmp_path):
+    out = tmp_path / "tuned"
+    assert main(["convert", "--backbone", "pi3", "--out", str(out), *FAST, "distill.stage2.lr=1e-2",
+                 "distill.stage2.train_exact_projections=true"]) == 0
+    adapter = get_adapter("pi3")
+    original = resolve_teacher(adapter, record=json.loads((out / "summary.json").read_text())["teacher"])[0]
+    before = {k: v.clone() for k, v in original.state_dict().items()}
+    model = primeify.wrap(original, artifact=out)  # the fingerprint is of the original weights
+    meta = json.loads((out / CONFIG_NAME).read_text())
+    assert meta["tuned_base"] and all(".base.qkv." in k or ".base.proj." in k for k in meta["tuned_base"])
+    state = model.state_dict()
+    assert any(not torch.equal(state[k], before[k.replace(".base.", ".")]) for k in meta["tuned_base"])

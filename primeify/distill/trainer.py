@@ -96,6 +96,9 @@ class Distiller:
         self.collate = collate or (lambda samples: {"images": torch.stack([s["images"] for s in samples])})
         self.log_file = self.out_dir / "log.jsonl"
         self.raw_model = model
+        # The teacher of stage 2 is the original model: with tuned projections its own q/k/v and output
+        # projections are swapped back in for the teacher pass. Taken here, before a resume loads tuned ones.
+        self.original_projections = {name: p.detach().clone() for name, p in self.projections().items()}
 
     # -- schedule ----------------------------------------------------------------------------------
     def stage_steps(self, stage: str) -> int:
@@ -126,7 +129,7 @@ class Distiller:
         hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured[p].append(out)) for path, layer in layers.items()]
         try:
             set_policy(self.raw_model, "exact")
-            with torch.no_grad():
+            with torch.no_grad(), self.originals():
                 teacher = self.forward_fn(model, images)
             set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"],
                        with_mean=self.cfg["stage2"]["mix"] == "all")
@@ -144,10 +147,32 @@ class Distiller:
         loss = sum(terms.values())
         return loss, {k: float(v.detach()) for k, v in terms.items()}
 
+    def projections(self) -> dict[str, nn.Parameter]:
+        """The wrapped layers' q/k/v and output projection parameters (stage 2 may tune them), by model name."""
+        if not self.cfg["stage2"]["train_exact_projections"]:
+            return {}
+        return {f"{path}.base.{module}.{name}": p for path, layer in prime_layers(self.raw_model).items()
+                for module in ("qkv", "proj") for name, p in getattr(layer.base, module).named_parameters()}
+
+    @contextlib.contextmanager
+    def originals(self) -> Any:
+        """Within: the projections hold the original weights (the teacher's); after, the tuned ones again."""
+        params = self.projections()
+        tuned = {name: p.detach().clone() for name, p in params.items()}
+        with torch.no_grad():
+            for name, p in params.items():
+                p.copy_(self.original_projections[name])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for name, p in params.items():
+                    p.copy_(tuned[name])
+
     def _trainable(self, stage: str, layers: dict[str, PrimeAttention]) -> list[nn.Parameter]:
         params = [p for layer in layers.values() for p in layer.prime_parameters().values()]
-        if stage == "stage2" and self.cfg["stage2"]["train_exact_projections"]:
-            params += [p for layer in layers.values() for m in (layer.base.qkv, layer.base.proj) for p in m.parameters()]
+        if stage == "stage2":
+            params += list(self.projections().values())
         return params
 
     # -- the loop ----------------------------------------------------------------------------------

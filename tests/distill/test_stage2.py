@@ -56,3 +56,26 @@ def test_stage2_mixes_the_modes_the_recipe_names(tmp_path, mix, with_mean):
         "checkpoint_every": 100, "stage1": {"epochs": 0}, "stage2": {"epochs": 1, "mix": mix}}})
     Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
     assert ("soft", with_mean) in seen and ("soft", not with_mean) not in seen
+
+
+def test_tuned_projections_never_move_the_teacher(tmp_path):
+    torch.manual_seed(0)
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0})
+    sample = tokens_dataset(1)[0]
+    teacher_outputs = []
+
+    def forward(m, x):
+        out = m(x)
+        if all(layer.policy.name == "exact" for layer in primeify.prime_layers(m).values()):
+            teacher_outputs.append(out.detach().clone())
+        return {"out": out}
+
+    recipe = validate_recipe({"backbone": "generic", "distill": {"checkpoint_every": 100, "stage1": {"epochs": 0},
+                              "stage2": {"epochs": 3, "lr": 5e-2, "train_exact_projections": True}}})
+    distiller = Distiller(model, forward, [sample, sample], recipe["distill"], tmp_path, batch_size=2)
+    distiller.fit()
+    assert len(teacher_outputs) == 3
+    for out in teacher_outputs[1:]:
+        assert torch.equal(out, teacher_outputs[0])  # the target stays the original model's
+    moved = [name for name, p in distiller.projections().items() if not torch.equal(p, distiller.original_projections[name])]
+    assert moved  # while the student's projections were tuned
