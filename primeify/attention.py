@@ -100,7 +100,7 @@ class PrimeAttention(nn.Module):
         short = N < self.config.min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             y = self._attention(q, k, v, mask).transpose(1, 2)  # (B, N, H, d)
-            s = self.router(q, k)[1] if getattr(self.policy, "observe", False) else None  # (B, H)
+            s = self._saliency(self.router(q, k)[1], N) if getattr(self.policy, "observe", False) else None  # (B, H)
             self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
         elif isinstance(self.policy, DistillPolicy):
             self._check_routable(mask)
@@ -111,6 +111,7 @@ class PrimeAttention(nn.Module):
             self._check_routable(mask)
             r, s = self.router(q, k)  # (B, H, N), (B, H)
             self._check_finite(x, s)
+            s = self._saliency(s, N)
             if isinstance(self.policy, SoftPolicy):
                 y = self._soft(q, k, v, r, self.policy.weights(s))
                 modes = self.policy.assign(s)
@@ -119,6 +120,10 @@ class PrimeAttention(nn.Module):
                 y = self._routed(q, k, v, r, modes)
             self._record(modes, s)
         return self.spec.project(self.base, y.reshape(B, N, C))
+
+    def _saliency(self, s: Tensor, tokens: int) -> Tensor:
+        """Saliencies (B, H) in the units the thresholds use: the router's own, or times N (relative)."""
+        return s * tokens if self.config.saliency == "relative" else s
 
     # -- modes -------------------------------------------------------------------------------------
     def _attention(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -166,7 +171,7 @@ class PrimeAttention(nn.Module):
             "router": router_loss(r, targets.p, policy.peak_weight),
             "latent": latent_loss(y_hat - v, targets.delta(v), policy.cos_weight),
         }
-        self._record(torch.full((B, H), EXACT, dtype=torch.long, device=v.device), s)
+        self._record(torch.full((B, H), EXACT, dtype=torch.long, device=v.device), self._saliency(s, N))
         return targets.out, s
 
     # -- bookkeeping -------------------------------------------------------------------------------

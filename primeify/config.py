@@ -4,19 +4,25 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["PrimeConfig", "check_thresholds"]
+__all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS"]
+
+SALIENCY_UNITS = ("absolute", "relative")
 
 
-def check_thresholds(tau_low: float, tau_high: float) -> None:
-    """Raise ValueError unless ``0 <= tau_low < tau_high <= 1`` (saliencies are probabilities)."""
-    if not (0.0 <= tau_low < tau_high <= 1.0):
+def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "absolute") -> None:
+    """Raise ValueError unless ``0 <= tau_low < tau_high``, and ``tau_high <= 1`` for absolute saliencies
+    (probabilities); relative ones (multiples of uniform attention) have no upper bound. ``None``: either."""
+    upper = 1.0 if saliency == "absolute" else math.inf
+    if not (0.0 <= tau_low < tau_high <= upper):
+        bound = " <= 1 (absolute saliencies are probabilities)" if saliency == "absolute" else ""
         raise ValueError(
-            f"routing thresholds need 0 <= tau_low < tau_high <= 1, got tau_low={tau_low}, "
-            f"tau_high={tau_high}; the paper's defaults are tau_low=0.01, tau_high=0.2"
+            f"routing thresholds need 0 <= tau_low < tau_high{bound}, got tau_low={tau_low}, "
+            f"tau_high={tau_high}; the paper's defaults are tau_low=0.01, tau_high=0.2 (absolute)"
         )
 
 
@@ -30,6 +36,10 @@ class PrimeConfig:
         dropout: dropout inside the surrogate MLPs while training (paper: 0.1).
         tau_low: saliency at or below which a head is mean-pooled under the routed policy.
         tau_high: saliency at or above which a head runs exact softmax attention.
+        saliency: the units thresholds are in. ``"absolute"``: the router's ``s = max_k r_k``, a
+            probability (the paper's). ``"relative"``: ``s * N``, in multiples of uniform attention
+            ``1 / N``. A softmax maximum falls as tokens are added, so absolute thresholds calibrated
+            at one sequence length route differently at another; relative ones keep their meaning.
         soft_temperature: temperature of the soft policy's gates, in units of log-saliency.
         targets: module paths or ``re:`` patterns; required by the ``generic`` adapter and, for
             the other adapters, a replacement of the targets they find.
@@ -45,13 +55,16 @@ class PrimeConfig:
     tau_low: float = 0.01
     tau_high: float = 0.2
     soft_temperature: float = 0.5
+    saliency: str = "absolute"
     targets: list[str] | None = None
     check_finite: bool = True
     min_tokens: int = 0
     seed: int = 67
 
     def __post_init__(self) -> None:
-        check_thresholds(self.tau_low, self.tau_high)
+        if self.saliency not in SALIENCY_UNITS:
+            raise ValueError(f"saliency must be one of {', '.join(SALIENCY_UNITS)}, got {self.saliency!r}")
+        check_thresholds(self.tau_low, self.tau_high, self.saliency)
         for name in ("router_hidden", "surrogate_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")

@@ -99,11 +99,12 @@ def calibrate_thresholds(model: nn.Module, forward: Callable, dataset: Dataset, 
             forward(model, images.to(device))
             saliencies += [layer.last_saliency.flatten().float().cpu() for layer in layers]
     s = torch.cat(saliencies).sort().values
-    tau_high = float(torch.quantile(s, 1 - exact_fraction)) if exact_fraction > 0 else 1.0
+    never = 1.0 if layers[0].config.saliency == "absolute" else 1e9  # above any saliency: no exact head
+    tau_high = float(torch.quantile(s, 1 - exact_fraction)) if exact_fraction > 0 else never
     tau_low = float(torch.quantile(s, mean_fraction)) if mean_fraction > 0 else 0.0
     if tau_low >= tau_high:  # few distinct saliencies: keep the exact share, give up some mean heads
         tau_low = float(s[s < tau_high].max()) if bool((s < tau_high).any()) else 0.0
-    return tau_low, min(1.0, tau_high)
+    return tau_low, min(never, tau_high)
 
 
 @torch.no_grad()
@@ -182,7 +183,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     surgery = cfg["surgery"]
     wrap(model, backbone, config={"router_hidden": surgery["router_hidden"], "surrogate_hidden": surgery["surrogate_hidden"],
                                   "dropout": surgery["dropout"], "targets": surgery["targets"], "seed": seed,
-                                  "min_tokens": surgery["min_tokens"],
+                                  "min_tokens": surgery["min_tokens"], "saliency": surgery["saliency"],
                                   "tau_low": cfg["export"]["tau_low"], "tau_high": cfg["export"]["tau_high"]})
 
     from .distill.trainer import Distiller

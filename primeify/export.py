@@ -167,7 +167,7 @@ def read_artifact(path: str | Path) -> Artifact:
         version = meta["format_version"]
         if version != FORMAT_VERSION:
             raise ArtifactError(f"{config_file} has format version {version}; this primeify reads version {FORMAT_VERSION}")
-        config = PrimeConfig.from_any(meta["config"])
+        config = PrimeConfig.from_any({"saliency": "absolute", **meta["config"]})  # older artifacts: absolute
         artifact = Artifact(folder, meta["backbone"], list(meta["targets"]), config, dict(meta["thresholds"]),
                             meta["base_fingerprint"], {}, dict(meta.get("summary") or {}), list(meta.get("tuned_base", [])))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:

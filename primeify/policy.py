@@ -59,7 +59,7 @@ class RoutedPolicy:
     name: ClassVar[str] = "routed"
 
     def __post_init__(self) -> None:
-        check_thresholds(self.tau_low, self.tau_high)
+        check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
 
     def assign(self, saliency: Tensor) -> Tensor:
         """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation."""
@@ -93,7 +93,7 @@ class SoftPolicy:
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
-        check_thresholds(self.tau_low, self.tau_high)
+        check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
         if self.temperature <= 0:
             raise ValueError(f"soft temperature must be > 0, got {self.temperature}")
 

@@ -68,6 +68,7 @@ SCHEMA: dict[str, Any] = {
         "dropout": Field(float, 0.1, minimum=0.0, maximum=0.99),
         "targets": Field(list, None, nullable=True),
         "min_tokens": Field(int, 1024, minimum=0),
+        "saliency": Field(str, "absolute", choices=("absolute", "relative")),  # the thresholds' units (PrimeConfig)
     },
     "data": {
         "source": Field(str, "synthetic", choices=("synthetic", "folder")),
@@ -100,8 +101,8 @@ SCHEMA: dict[str, Any] = {
     },
     "export": {
         "thresholds": Field(str, "fixed", choices=("fixed", "calibrate")),
-        "tau_low": Field(float, 0.01, minimum=0.0, maximum=1.0),
-        "tau_high": Field(float, 0.2, minimum=0.0, maximum=1.0),
+        "tau_low": Field(float, 0.01, minimum=0.0),
+        "tau_high": Field(float, 0.2, minimum=0.0),
         "exact_fraction": Field(float, 0.08, minimum=0.0, maximum=1.0),
         "mean_fraction": Field(float, 0.5, minimum=0.0, maximum=1.0),
     },
@@ -170,6 +171,9 @@ def validate_recipe(raw: dict[str, Any], source: str = "recipe", backbones: Sequ
     export = recipe["export"]
     if isinstance(export["tau_low"], float) and isinstance(export["tau_high"], float) and export["tau_low"] >= export["tau_high"]:
         errors.append(f"export.tau_low: must be below export.tau_high ({export['tau_low']} >= {export['tau_high']})")
+    if recipe["surgery"]["saliency"] == "absolute" and isinstance(export["tau_high"], float) and export["tau_high"] > 1:
+        errors.append(f"export.tau_high: {export['tau_high']} is above 1, the largest absolute saliency (a probability); "
+                      "use surgery.saliency: relative for thresholds in multiples of uniform attention")
     data = recipe["data"]
     if data["source"] == "folder" and not data["path"]:
         errors.append("data.path: required when data.source is 'folder'")

@@ -182,3 +182,21 @@ def test_short_inputs_run_exact_below_min_tokens():
         assert bool((prime.last_modes == EXACT).all())
         prime.config.min_tokens = 24
         assert not torch.allclose(prime(x, pos=pos), expected, atol=1e-4)
+
+
+def test_relative_saliency_is_the_routers_times_tokens_and_survives_a_doubled_sequence():
+    base, prime = make_layer(rope=False)
+    x, _ = inputs(2)
+    prime.policy = FixedPolicy((0.5, 0.25, 0.25))
+    with torch.no_grad():
+        prime(x)
+        absolute = prime.last_saliency.clone()
+        prime.config.saliency = "relative"
+        prime(x)
+        assert_close(prime.last_saliency, absolute * x.shape[1])
+        relative = prime.last_saliency.clone()
+        prime(torch.cat([x, x], dim=1))  # every token twice: each attention weight halves
+        assert_close(prime.last_saliency, relative, rtol=1e-5, atol=1e-5)  # relative: unchanged
+        prime.config.saliency = "absolute"
+        prime(torch.cat([x, x], dim=1))
+        assert_close(prime.last_saliency, absolute / 2, rtol=1e-5, atol=1e-6)  # absolute: halved

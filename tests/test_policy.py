@@ -10,10 +10,19 @@ def test_routed_boundaries_follow_the_paper():
     assert policy.assign(s).tolist() == [[MEAN, MEAN, SURROGATE, SURROGATE, SURROGATE, EXACT, EXACT]]
 
 
-@pytest.mark.parametrize("low,high", [(0.2, 0.2), (0.3, 0.1), (-0.1, 0.5), (0.1, 1.5)])
+@pytest.mark.parametrize("low,high", [(0.2, 0.2), (0.3, 0.1), (-0.1, 0.5)])
 def test_bad_thresholds_are_rejected(low, high):
     with pytest.raises(ValueError, match="tau_low < tau_high"):
         RoutedPolicy(low, high)
+
+
+def test_thresholds_above_one_are_relative_saliencies_only():
+    from primeify import PrimeConfig
+
+    with pytest.raises(ValueError, match="absolute saliencies are probabilities"):
+        PrimeConfig(tau_low=2.0, tau_high=40.0)
+    assert PrimeConfig(tau_low=2.0, tau_high=40.0, saliency="relative").tau_high == 40.0
+    assert RoutedPolicy(2.0, 40.0).assign(torch.tensor([[1.0, 3.0, 50.0]])).tolist() == [[MEAN, SURROGATE, EXACT]]
 
 
 @pytest.mark.parametrize("fractions", [(0.5, 0.5, 0.5), (0.2, 0.2, 0.2), (1.2, -0.2, 0.0), (0.5, 0.5)])

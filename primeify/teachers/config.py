@@ -50,7 +50,7 @@ _LOSS = {
         "conf_alpha": Field(float, 0.2, minimum=0.0),
     },
     "pi3": {
-        "camera": Field(float, 1.0, minimum=0.0),
+        "camera": Field(float, 5.0, minimum=0.0),  # relative-pose errors are small numbers: weigh them up
         "points": Field(float, 1.0, minimum=0.0),  # local points, scale-aligned
         "conf": Field(float, 0.1, minimum=0.0),
         "gradient": Field(float, 1.0, minimum=0.0),
@@ -67,18 +67,18 @@ def _schema(backbone: str) -> dict[str, Any]:
         "data": {
             "height": Field(int, 84, minimum=14),
             "width": Field(int, 112, minimum=14),
-            "min_views": Field(int, 4, minimum=2),
-            "max_views": Field(int, 16, minimum=2),
+            "min_views": Field(int, 2, minimum=2),
+            "max_views": Field(int, 10, minimum=2),
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
             "held_out_scenes": Field(int, 16, minimum=1),
         },
         "train": {
-            "steps": Field(int, 3000, minimum=1),
-            "lr": Field(float, 5e-4, minimum=0.0),
+            "steps": Field(int, 4000, minimum=1),
+            "lr": Field(float, 1e-3, minimum=0.0),
             "weight_decay": Field(float, 0.05, minimum=0.0),
-            "warmup_steps": Field(int, 200, minimum=0),
+            "warmup_steps": Field(int, 300, minimum=0),
             "max_grad_norm": Field(float, 1.0, minimum=0.0, nullable=True),
             "seed": Field(int, 0),
             "mixed_precision": Field(str, "no", choices=("no", "bf16")),
