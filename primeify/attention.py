@@ -61,8 +61,10 @@ class PrimeAttention(nn.Module):
         self.base = base
         num_heads, head_dim = spec.num_heads(base), spec.head_dim(base)
         # Initialised on the CPU in float32, then moved: the same seed gives the same weights anywhere.
-        self.router = HeadRouter(num_heads, head_dim, self.config.router_hidden)
-        self.surrogate = SurrogateAttention(num_heads, head_dim, self.config.surrogate_hidden, self.config.dropout)
+        c = self.config
+        self.router = HeadRouter(num_heads, head_dim, c.router_hidden, c.query)
+        self.surrogate = SurrogateAttention(num_heads, head_dim, c.surrogate_hidden, c.dropout, c.context, c.residual,
+                                            c.surrogate)
         weight = base.qkv.weight
         self.router.to(device=weight.device, dtype=weight.dtype)
         self.surrogate.to(device=weight.device, dtype=weight.dtype)
@@ -143,7 +145,8 @@ class PrimeAttention(nn.Module):
             y[exact_b, :, exact_h] = out.squeeze(0)
         sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
         if sur_b.numel():
-            y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h)  # (S, N, d)
+            qk = (q[sur_b, sur_h], k[sur_b, sur_h]) if self.surrogate.needs_qk else ()
+            y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk)  # (S, N, d)
         mean_b, mean_h = (modes == MEAN).nonzero(as_tuple=True)
         if mean_b.numel():
             y[mean_b, :, mean_h] = v.mean(dim=2)[mean_b, mean_h].unsqueeze(1)  # (M, 1, d) broadcast over N
@@ -153,7 +156,8 @@ class PrimeAttention(nn.Module):
         """Soft routing: every mode for every head, mixed by weights (B, H, 3). Returns (B, N, H, d)."""
         B, H, N, d = v.shape
         heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
-        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads).view(B, H, N, d)
+        qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
+        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk).view(B, H, N, d)
         mean = v.mean(dim=2, keepdim=True)  # (B, H, 1, d)
         w = weights.to(v.dtype)[..., None, None]  # (B, H, 3, 1, 1)
         y = w[:, :, MEAN] * mean + w[:, :, SURROGATE] * surrogate + w[:, :, EXACT] * self._attention(q, k, v)
@@ -166,7 +170,8 @@ class PrimeAttention(nn.Module):
         r, s = self.router(q, k)  # (B, H, N), (B, H)
         heads = torch.arange(H, device=v.device).repeat(B)
         # The surrogate learns on the router's current routing, detached: each loss trains one module.
-        y_hat = self.surrogate(v.reshape(B * H, N, d), r.detach().reshape(B * H, N), heads).view(B, H, N, d)
+        qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
+        y_hat = self.surrogate(v.reshape(B * H, N, d), r.detach().reshape(B * H, N), heads, *qk).view(B, H, N, d)
         self.last_losses = {
             "router": router_loss(r, targets.p, policy.peak_weight),
             "latent": latent_loss(y_hat - v, targets.delta(v), policy.cos_weight),

@@ -12,6 +12,8 @@ from typing import Any
 __all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS"]
 
 SALIENCY_UNITS = ("absolute", "relative")
+_CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
+            "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear")}
 
 
 def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "absolute") -> None:
@@ -41,6 +43,14 @@ class PrimeConfig:
             ``1 / N``. A softmax maximum falls as tokens are added, so absolute thresholds calibrated
             at one sequence length route differently at another; relative ones keep their meaning.
         soft_temperature: temperature of the soft policy's gates, in units of log-saliency.
+        routing: ``"three"`` modes (the method), or ``"binary"``: exact or mean pooling only (ablation).
+        query: the router's pooled query: ``"pooled"`` (gated attention pooling, the method) or
+            ``"mean"`` (the mean query; ablation).
+        context: the surrogate's context ``C``: ``"routed"`` (``r V``, the method) or ``"mean"`` (the mean
+            of V; ablation).
+        residual: the surrogate's gated per-token correction ``gamma * delta`` (False: ``C`` alone; ablation).
+        surrogate: ``"mlp"`` (the method) or ``"linear"``: parameter-free linear attention with the
+            head's own q and k, ``phi(q) (phi(k)^T V) / (phi(q) . sum phi(k))``, ``phi = elu + 1`` (ablation).
         targets: module paths or ``re:`` patterns; required by the ``generic`` adapter and, for
             the other adapters, a replacement of the targets they find.
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
@@ -56,14 +66,20 @@ class PrimeConfig:
     tau_high: float = 0.2
     soft_temperature: float = 0.5
     saliency: str = "absolute"
+    routing: str = "three"
+    query: str = "pooled"
+    context: str = "routed"
+    residual: bool = True
+    surrogate: str = "mlp"
     targets: list[str] | None = None
     check_finite: bool = True
     min_tokens: int = 0
     seed: int = 67
 
     def __post_init__(self) -> None:
-        if self.saliency not in SALIENCY_UNITS:
-            raise ValueError(f"saliency must be one of {', '.join(SALIENCY_UNITS)}, got {self.saliency!r}")
+        for name, allowed in _CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}")
         check_thresholds(self.tau_low, self.tau_high, self.saliency)
         for name in ("router_hidden", "surrogate_hidden"):
             if int(getattr(self, name)) < 1:

@@ -180,10 +180,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
         _prepare_out(out, existing, resume, overwrite)
         dump_recipe(cfg, out / "recipe.yaml")
     processes.wait_for_everyone()
-    surgery = cfg["surgery"]
-    wrap(model, backbone, config={"router_hidden": surgery["router_hidden"], "surrogate_hidden": surgery["surrogate_hidden"],
-                                  "dropout": surgery["dropout"], "targets": surgery["targets"], "seed": seed,
-                                  "min_tokens": surgery["min_tokens"], "saliency": surgery["saliency"],
+    wrap(model, backbone, config={**cfg["surgery"], "seed": seed,
                                   "tau_low": cfg["export"]["tau_low"], "tau_high": cfg["export"]["tau_high"]})
 
     from .distill.trainer import Distiller

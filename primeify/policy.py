@@ -28,6 +28,9 @@ __all__ = [
     "SURROGATE",
     "EXACT",
     "MODE_NAMES",
+    "ALL_MODES",
+    "BINARY",
+    "PAPER_STAGE2",
     "ExactPolicy",
     "RoutedPolicy",
     "SoftPolicy",
@@ -52,18 +55,34 @@ class ExactPolicy:
     name: ClassVar[str] = "exact"
 
 
+ALL_MODES = ("mean", "surrogate", "exact")
+BINARY = ("mean", "exact")  # the paper's binary-routing ablation: no surrogate
+PAPER_STAGE2 = ("surrogate", "exact")  # the paper's stage-2 mixture: mean pooling comes in at export
+
+
+def _check_modes(modes: tuple[str, ...], allowed: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
+    modes = tuple(modes)
+    if modes not in allowed:
+        raise ValueError(f"modes {modes} are not a supported mix; allowed: {', '.join(map(str, allowed))}")
+    return modes
+
+
 @dataclass(frozen=True)
 class RoutedPolicy:
+    """``modes=BINARY`` routes every head below ``tau_high`` to mean pooling (no surrogate)."""
+
     tau_low: float = 0.01
     tau_high: float = 0.2
+    modes: tuple[str, ...] = ALL_MODES
     name: ClassVar[str] = "routed"
 
     def __post_init__(self) -> None:
         check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
+        object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, BINARY)))
 
     def assign(self, saliency: Tensor) -> Tensor:
         """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation."""
-        modes = torch.full_like(saliency, SURROGATE, dtype=torch.long)
+        modes = torch.full_like(saliency, SURROGATE if "surrogate" in self.modes else MEAN, dtype=torch.long)
         modes[saliency >= self.tau_high] = EXACT
         modes[saliency <= self.tau_low] = MEAN
         return modes
@@ -82,28 +101,33 @@ class SoftPolicy:
     Gating in log-saliency matches the thresholds' spread (s lies in [1/N, 1]). Because
     tau_low < tau_high, w_exact + w_mean < 1, so all three weights are positive and sum to 1, and
     as T -> 0 the mixture becomes the routed policy. All modes run for all heads: training cost.
-    With ``with_mean=False`` (the paper's stage 2) only surrogate and exact attention mix:
-    ``w_mean = 0``, ``w_sur = 1 - w_exact``; mean pooling then comes in at export, untrained.
+    With ``modes=PAPER_STAGE2`` (the paper's stage 2) only surrogate and exact attention mix,
+    ``w_sur = 1 - w_exact``, and mean pooling comes in at export, untrained; with ``modes=BINARY``
+    only mean pooling and exact attention, ``w_mean = 1 - w_exact``.
     """
 
     tau_low: float = 0.01
     tau_high: float = 0.2
     temperature: float = 0.5
-    with_mean: bool = True
+    modes: tuple[str, ...] = ALL_MODES
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
         check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
         if self.temperature <= 0:
             raise ValueError(f"soft temperature must be > 0, got {self.temperature}")
+        object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, PAPER_STAGE2, BINARY)))
 
     def weights(self, saliency: Tensor) -> Tensor:
         """Mixture weights (B, H, 3) in mode order (mean, surrogate, exact)."""
         u = saliency.clamp_min(1e-12).log()
         w_exact = torch.sigmoid((u - math.log(self.tau_high)) / self.temperature)
-        w_mean = torch.sigmoid((math.log(max(self.tau_low, 1e-12)) - u) / self.temperature)
-        if not self.with_mean:
-            w_mean = torch.zeros_like(w_mean)
+        if self.modes == PAPER_STAGE2:
+            w_mean = torch.zeros_like(w_exact)
+        elif self.modes == BINARY:
+            w_mean = 1.0 - w_exact
+        else:
+            w_mean = torch.sigmoid((math.log(max(self.tau_low, 1e-12)) - u) / self.temperature)
         return torch.stack([w_mean, 1.0 - w_exact - w_mean, w_exact], dim=-1)
 
     def assign(self, saliency: Tensor) -> Tensor:
@@ -170,9 +194,10 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
     config = config or PrimeConfig()
     defaults: dict[str, Any] = {}
     if policy in ("routed", "soft"):
-        defaults = {"tau_low": config.tau_low, "tau_high": config.tau_high}
+        defaults = {"tau_low": config.tau_low, "tau_high": config.tau_high,
+                    "modes": BINARY if config.routing == "binary" else ALL_MODES}
     if policy == "soft":
-        defaults.update(temperature=config.soft_temperature, with_mean=True)
+        defaults["temperature"] = config.soft_temperature
     allowed = set(defaults) | {"fixed": {"fractions"}, "distill": {"peak_weight", "cos_weight"},
                                "exact": {"observe"}}.get(policy, set())
     unknown = sorted(set(kwargs) - allowed)

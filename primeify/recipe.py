@@ -69,6 +69,12 @@ SCHEMA: dict[str, Any] = {
         "targets": Field(list, None, nullable=True),
         "min_tokens": Field(int, 1024, minimum=0),
         "saliency": Field(str, "absolute", choices=("absolute", "relative")),  # the thresholds' units (PrimeConfig)
+        # The paper's ablations (PrimeConfig documents each): the defaults are the method itself.
+        "routing": Field(str, "three", choices=("three", "binary")),
+        "query": Field(str, "pooled", choices=("pooled", "mean")),
+        "context": Field(str, "routed", choices=("routed", "mean")),
+        "residual": Field(bool, True),
+        "surrogate": Field(str, "mlp", choices=("mlp", "linear")),
     },
     "data": {
         "source": Field(str, "synthetic", choices=("synthetic", "folder")),

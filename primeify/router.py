@@ -29,23 +29,26 @@ class HeadRouter(nn.Module):
         num_heads: number of attention heads H.
         head_dim: per-head feature size d.
         hidden: size of the gated pooling's hidden layer (paper: 64).
+        query: ``"pooled"`` (gated attention pooling) or ``"mean"``: the mean query, an ablation whose
+            pooling parameters stay unused.
         device: where to create the parameters.
         dtype: dtype of the parameters.
     """
 
-    trainable_parameter_names = ("gate_tanh", "gate_sigmoid", "gate_out")
+    trainable_parameter_names = ("gate_tanh", "gate_sigmoid", "gate_out")  # unused under query="mean"
 
     def __init__(
         self,
         num_heads: int,
         head_dim: int,
         hidden: int = 64,
+        query: str = "pooled",
         *,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        self.num_heads, self.head_dim, self.hidden = num_heads, head_dim, hidden
+        self.num_heads, self.head_dim, self.hidden, self.query = num_heads, head_dim, hidden, query
         factory = {"device": device, "dtype": dtype}
         # W_h and U_h as separate stacks: (H, d, hidden) each. Two matmuls give contiguous
         # outputs for tanh and sigmoid, which run much slower on strided halves of one tensor.
@@ -78,8 +81,11 @@ class HeadRouter(nn.Module):
             r: (B, H, N) float32 (float64 for float64 inputs) routing vector over the keys, each row summing to 1.
             s: (B, H) saliency in r's dtype, the maximum of r.
         """
-        alpha = self.pooling_weights(q)  # (B, H, N)
-        q_pool = torch.matmul(alpha.unsqueeze(-2).to(q.dtype), q)  # (B, H, 1, d)
+        if self.query == "mean":
+            q_pool = q.mean(dim=-2, keepdim=True)  # (B, H, 1, d)
+        else:
+            alpha = self.pooling_weights(q)  # (B, H, N)
+            q_pool = torch.matmul(alpha.unsqueeze(-2).to(q.dtype), q)  # (B, H, 1, d)
         logits = torch.matmul(q_pool, k.transpose(-1, -2)).squeeze(-2)  # (B, H, N)
         r = (logits.to(_accumulation_dtype(logits)) / math.sqrt(self.head_dim)).softmax(dim=-1)
         return r, r.amax(dim=-1)

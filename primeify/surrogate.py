@@ -29,6 +29,10 @@ class SurrogateAttention(nn.Module):
         head_dim: per-head feature size d.
         hidden: hidden size of MLP_gamma and MLP_delta (paper: 64).
         dropout: dropout on the hidden activations while training (paper: 0.1).
+        context: ``"routed"``, ``C_h = r_h V_h`` (the method), or ``"mean"``, the mean of V (ablation).
+        residual: add the gated correction ``gamma * delta`` (False: ``y_i = C_h`` alone; ablation).
+        kind: ``"mlp"`` (the method) or ``"linear"``: parameter-free linear attention with the head's own
+            q and k, ``phi(q_i) (phi(K)^T V) / (phi(q_i) . sum_j phi(k_j))`` with ``phi = elu + 1`` (ablation).
         device: where to create the parameters.
         dtype: dtype of the parameters.
     """
@@ -41,12 +45,16 @@ class SurrogateAttention(nn.Module):
         head_dim: int,
         hidden: int = 64,
         dropout: float = 0.1,
+        context: str = "routed",
+        residual: bool = True,
+        kind: str = "mlp",
         *,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         self.num_heads, self.head_dim, self.hidden = num_heads, head_dim, hidden
+        self.context, self.residual, self.kind = context, residual, kind
         factory = {"device": device, "dtype": dtype}
         # First layers of MLP_gamma and MLP_delta side by side, split by input half [v | C]:
         self.fc1_v = nn.Parameter(torch.empty(num_heads, head_dim, 2 * hidden, **factory))  # (H, d, 2h)
@@ -68,20 +76,33 @@ class SurrogateAttention(nn.Module):
         nn.init.zeros_(self.fc2_delta)
         nn.init.zeros_(self.fc2_bias)
 
-    def forward(self, v: Tensor, r: Tensor, heads: Tensor) -> Tensor:
+    @property
+    def needs_qk(self) -> bool:
+        """Whether `forward` needs the pairs' queries and keys (the linear-attention ablation)."""
+        return self.kind == "linear"
+
+    def forward(self, v: Tensor, r: Tensor, heads: Tensor, q: Tensor | None = None, k: Tensor | None = None) -> Tensor:
         """Surrogate outputs for P (sample, head) pairs.
 
         Args:
             v: (P, N, d) values of the pairs.
             r: (P, N) routing vectors of the pairs.
             heads: (P,) head index of each pair, selecting its parameters.
+            q, k: (P, N, d) queries and keys of the pairs; only the linear-attention kind reads them.
 
         Returns:
             (P, N, d) surrogate outputs, in v's dtype.
         """
+        if self.kind == "linear":
+            return _linear_attention(q, k, v)
         out_dtype, dtype = v.dtype, self.fc1_v.dtype
         v = v.to(dtype)
-        context = torch.matmul(r.to(dtype).unsqueeze(-2), v)  # C_h: (P, 1, d)
+        if self.context == "mean":
+            context = v.mean(dim=1, keepdim=True)  # (P, 1, d)
+        else:
+            context = torch.matmul(r.to(dtype).unsqueeze(-2), v)  # C_h: (P, 1, d)
+        if not self.residual:
+            return context.expand_as(v).to(out_dtype)  # (P, N, d)
         # The C_h half of the first layer, once per pair: (P, 1, 2h)
         per_head = torch.baddbmm(self.fc1_bias[heads].unsqueeze(1), context, self.fc1_c[heads])
         hidden = torch.baddbmm(per_head, v, self.fc1_v[heads])  # (P, N, 2h)
@@ -95,3 +116,12 @@ class SurrogateAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return f"heads={self.num_heads}, head_dim={self.head_dim}, hidden={self.hidden}"
+
+
+def _linear_attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+    """Kernelised attention of (P, N, d) q, k, v with phi = elu + 1, in O(N d^2), float32 accumulation."""
+    acc = torch.promote_types(v.dtype, torch.float32)
+    phi_q, phi_k = F.elu(q.to(acc)) + 1, F.elu(k.to(acc)) + 1  # (P, N, d), positive
+    kv = phi_k.transpose(-1, -2) @ v.to(acc)  # (P, d, d)
+    norm = phi_q @ phi_k.sum(dim=1, keepdim=True).transpose(-1, -2)  # (P, N, 1)
+    return (phi_q @ kv / norm).to(v.dtype)

@@ -57,7 +57,7 @@ def test_soft_weights_are_a_distribution_that_hardens_to_routed():
 
 def test_the_papers_stage2_mix_has_no_mean_pooling():
     s = torch.tensor([[0.001, 0.05, 0.5]])
-    both = SoftPolicy(0.01, 0.2, temperature=0.5, with_mean=False).weights(s)
+    both = SoftPolicy(0.01, 0.2, temperature=0.5, modes=("surrogate", "exact")).weights(s)
     three = SoftPolicy(0.01, 0.2, temperature=0.5).weights(s)
     assert bool((both[..., MEAN] == 0).all()) and bool((three[..., MEAN] > 0).all())
     torch.testing.assert_close(both[..., EXACT], three[..., EXACT])  # the exact gate is the same
@@ -69,3 +69,14 @@ def test_make_policy_errors_name_the_allowed_values():
         make_policy("rooted")
     with pytest.raises(TypeError, match="fractions"):
         make_policy("fixed", tau_low=0.1)
+
+
+def test_binary_routing_sends_the_surrogate_band_to_mean_pooling():
+    s = torch.tensor([[0.005, 0.05, 0.5]])
+    assert RoutedPolicy(0.01, 0.2, modes=("mean", "exact")).assign(s).tolist() == [[MEAN, MEAN, EXACT]]
+    w = SoftPolicy(0.01, 0.2, modes=("mean", "exact")).weights(s)
+    assert bool((w[..., SURROGATE] == 0).all())
+    torch.testing.assert_close(w[..., EXACT], SoftPolicy(0.01, 0.2).weights(s)[..., EXACT])
+    from primeify import PrimeConfig
+
+    assert make_policy("routed", PrimeConfig(routing="binary")).modes == ("mean", "exact")

@@ -48,3 +48,14 @@ def test_inference_path_equals_the_autograd_path():
         r, s = router(q, k)
     assert_close(r, r_grad.detach())
     assert_close(s, s_grad.detach())
+
+
+def test_mean_query_ablation_pools_the_plain_mean_whatever_the_gates():
+    trained = randomize_(HeadRouter(2, 8, hidden=5), seed=3)
+    ablated = HeadRouter(2, 8, hidden=5, query="mean")
+    ablated.load_state_dict(trained.state_dict())
+    q, k = torch.randn(1, 2, 12, 8), torch.randn(1, 2, 12, 8)
+    r, s = ablated(q, k)
+    expected = torch.softmax((q.mean(-2, keepdim=True) @ k.transpose(-1, -2)).squeeze(-2) / 8 ** 0.5, dim=-1)
+    assert_close(r, expected)
+    assert not torch.allclose(r, trained(q, k)[0])  # the trained gates would have pooled differently

@@ -39,3 +39,41 @@ def test_inference_path_equals_the_autograd_path():
     expected = sur(v, r, h).detach()
     with torch.no_grad():
         assert_close(sur(v, r, h), expected)
+
+
+def _ablated(seed=5, **switch):
+    """A trained-looking surrogate and one with a single ablation switch, sharing every weight."""
+    full = randomize_(SurrogateAttention(2, 8, hidden=6, dropout=0.0), seed=seed).double()
+    ablated = SurrogateAttention(2, 8, hidden=6, dropout=0.0, **switch).double()
+    ablated.load_state_dict(full.state_dict())
+    return full, ablated
+
+
+def test_mean_context_replaces_only_the_routed_context():
+    full, ablated = _ablated(context="mean")
+    v = torch.randn(3, 10, 8, dtype=torch.float64)
+    r = torch.softmax(torch.randn(3, 10, dtype=torch.float64), dim=-1)
+    heads = torch.tensor([0, 1, 1])
+    uniform = torch.full_like(r, 1 / 10)  # the mean of V is the routed context of a uniform r
+    assert_close(ablated(v, r, heads), full(v, uniform, heads))
+    assert not torch.allclose(ablated(v, r, heads), full(v, r, heads))
+
+
+def test_no_residual_is_the_routed_context_alone():
+    full, ablated = _ablated(residual=False)
+    v = torch.randn(2, 7, 8, dtype=torch.float64)
+    r = torch.softmax(torch.randn(2, 7, dtype=torch.float64), dim=-1)
+    out = ablated(v, r, torch.tensor([1, 0]))
+    assert_close(out, (r.unsqueeze(1) @ v).expand_as(v))
+    assert not torch.allclose(out, full(v, r, torch.tensor([1, 0])))
+
+
+def test_linear_attention_surrogate_matches_its_formula():
+    sur = SurrogateAttention(1, 4, kind="linear").double()
+    g = torch.Generator().manual_seed(1)
+    q, k, v = (torch.randn(2, 6, 4, generator=g, dtype=torch.float64) for _ in range(3))
+    out = sur(v, torch.full((2, 6), 1 / 6, dtype=torch.float64), torch.tensor([0, 0]), q, k)
+    phi = lambda t: torch.nn.functional.elu(t) + 1  # noqa: E731
+    for p in range(2):
+        weights = phi(q[p]) @ phi(k[p]).T  # (N, N) kernel scores, normalised per query
+        assert_close(out[p], (weights / weights.sum(-1, keepdim=True)) @ v[p])

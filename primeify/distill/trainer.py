@@ -33,6 +33,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..attention import PrimeAttention
+from ..policy import ALL_MODES, BINARY, PAPER_STAGE2
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
     append_jsonl,
@@ -131,8 +132,7 @@ class Distiller:
             set_policy(self.raw_model, "exact")
             with torch.no_grad(), self.originals():
                 teacher = self.forward_fn(model, images)
-            set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"],
-                       with_mean=self.cfg["stage2"]["mix"] == "all")
+            set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"], modes=self._stage2_modes(layers))
             student = self.forward_fn(model, images)
         finally:
             for hook in hooks:
@@ -146,6 +146,12 @@ class Distiller:
             terms["layers"] = torch.stack([_normalised_mse(outs[1], outs[0]) for outs in captured.values()]).mean()
         loss = sum(terms.values())
         return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+    def _stage2_modes(self, layers: dict[str, PrimeAttention]) -> tuple[str, ...]:
+        """The soft mixture: binary routing mixes mean and exact; else the recipe's mix."""
+        if next(iter(layers.values())).config.routing == "binary":
+            return BINARY
+        return ALL_MODES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
 
     def projections(self) -> dict[str, nn.Parameter]:
         """The wrapped layers' q/k/v and output projection parameters (stage 2 may tune them), by model name."""

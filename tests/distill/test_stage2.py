@@ -45,17 +45,17 @@ def test_after_fit_the_new_modules_are_back_in_eval_mode_and_routing_is_determin
         assert torch.equal(model(x), model(x))
 
 
-@pytest.mark.parametrize("mix,with_mean", [("surrogate_exact", False), ("all", True)])
-def test_stage2_mixes_the_modes_the_recipe_names(tmp_path, mix, with_mean):
+@pytest.mark.parametrize("mix,modes", [("surrogate_exact", ("surrogate", "exact")), ("all", ("mean", "surrogate", "exact"))])
+def test_stage2_mixes_the_modes_the_recipe_names(tmp_path, mix, modes):
     torch.manual_seed(0)
     model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS})
     seen = set()
     for layer in primeify.prime_layers(model).values():
-        layer.register_forward_hook(lambda m, a, out: seen.add((m.policy.name, getattr(m.policy, "with_mean", None))))
+        layer.register_forward_hook(lambda m, a, out: seen.add((m.policy.name, getattr(m.policy, "modes", None))))
     recipe = validate_recipe({"backbone": "generic", "distill": {
         "checkpoint_every": 100, "stage1": {"epochs": 0}, "stage2": {"epochs": 1, "mix": mix}}})
     Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
-    assert ("soft", with_mean) in seen and ("soft", not with_mean) not in seen
+    assert {mode for name, mode in seen if name == "soft"} == {modes}
 
 
 def test_tuned_projections_never_move_the_teacher(tmp_path):
