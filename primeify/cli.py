@@ -93,6 +93,60 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from . import wrap
+    from .adapters import get_adapter
+    from .calibrate import choose, explore, format_tradeoff, parse_targets
+    from .export import set_thresholds
+
+    try:
+        targets = parse_targets(args.target)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    adapter = get_adapter(args.backbone)
+    model, teacher = _teacher(adapter, args.weights, args.artifact)
+    model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
+    samples = [s["images"] for s in _samples(args, adapter, teacher)]
+    rows = explore(adapter, model, samples, args.mean_fraction)
+    chosen, reachable = choose(rows, targets)
+    wanted = ", ".join(f"{k}={v:g}" for k, v in targets.items())
+    record = {"targets": targets, "reachable": reachable, "chosen": chosen, "explored": rows, "samples": len(samples),
+              "data": args.data or "synthetic scenes", "mean_fraction": args.mean_fraction}
+    if args.json:
+        print(json.dumps(record, indent=2))
+    else:
+        print(f"{teacher['description']}; {len(samples)} samples; targets {wanted}")
+        print(format_tradeoff(rows, chosen))
+    if not reachable:
+        print(f"primeify: error: no explored point meets {wanted}; the closest is exact share "
+              f"{chosen['mix']['exact']:.3f}, AUC@30 vs teacher {chosen['auc_vs_teacher']:.4f}, AbsRel vs teacher "
+              f"{chosen['abs_rel_vs_teacher']:.4f}; the artifact was left unchanged (loosen a target)", file=sys.stderr)
+        return 1
+    set_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
+    if not args.json:
+        print(f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g} written to {args.artifact}")
+    return 0
+
+
+def _samples(args: argparse.Namespace, adapter: object, teacher: dict) -> list[dict]:
+    """``args.samples`` samples of ``args.views`` views: from --data, else held-out synthetic scenes."""
+    if args.data:
+        from .data.folders import ImageSequences
+
+        dataset = ImageSequences(args.data, args.views, seed=args.seed, preprocess=adapter.preprocess)
+        if len(dataset) < args.samples:
+            print(f"primeify: note: {args.data} gives {len(dataset)} samples of {args.views} views; using those",
+                  file=sys.stderr)
+    else:
+        from .data.synthetic import SyntheticScenes
+
+        p = adapter.patch_size
+        default = teacher.get("resolution") or (4 * p, 4 * p)  # a trained teacher's own, else 4 x 4 patches
+        size = (args.height or default[0], args.width or default[1])
+        dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
+    return [dataset[i] for i in range(min(args.samples, len(dataset)))]
+
+
 def _teacher_train(args: argparse.Namespace) -> int:
     from .teachers.run import format_card, train_teacher
 
@@ -174,21 +228,7 @@ def _eval(args: argparse.Namespace) -> int:
     args.views, args.samples = (args.views or [4])[0], args.samples or 4
     model, teacher = _teacher(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
-    if args.data:
-        from .data.folders import ImageSequences
-
-        dataset = ImageSequences(args.data, args.views, seed=args.seed, preprocess=adapter.preprocess)
-        if len(dataset) < args.samples:
-            print(f"primeify: note: {args.data} gives {len(dataset)} samples of {args.views} views; evaluating those",
-                  file=sys.stderr)
-    else:
-        from .data.synthetic import SyntheticScenes
-
-        p = adapter.patch_size
-        default = teacher.get("resolution") or (4 * p, 4 * p)  # a trained teacher's own, else 4 x 4 patches
-        size = (args.height or default[0], args.width or default[1])
-        dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
-    samples = (_with_matching_truth(dataset[i]) for i in range(min(args.samples, len(dataset))))
+    samples = [_with_matching_truth(sample) for sample in _samples(args, adapter, teacher)]
     report = evaluate(adapter, model, samples, align=args.align, icp=args.icp, device=args.device)
     report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes",
                   teacher=teacher["description"])
@@ -326,6 +366,27 @@ def _build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--plot", help="write the routing-per-layer figure to this PNG (needs matplotlib)")
     evaluate.set_defaults(func=_eval)
+
+    calibrate = commands.add_parser("calibrate", help="choose an artifact's thresholds for a target: exact-head budget "
+                                    "or fidelity floor", description="Explore exact-head shares on the teacher's hidden "
+                                    "states, check each on the routed model, and write the cheapest point meeting every "
+                                    "--target into the artifact (an unreachable target leaves it unchanged, exit 1).")
+    calibrate.add_argument("--backbone", required=True, choices=backbones)
+    calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
+    calibrate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came from)")
+    calibrate.add_argument("--target", action="append", required=True, metavar="KEY=VALUE",
+                           help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
+                           "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")
+    calibrate.add_argument("--data", help="image folders to calibrate on (default: held-out synthetic scenes)")
+    calibrate.add_argument("--samples", type=int, default=8)
+    calibrate.add_argument("--views", type=int, default=8)
+    calibrate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    calibrate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    calibrate.add_argument("--mean-fraction", type=float, default=0.5, help="share of heads mean-pooled at each point")
+    calibrate.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
+    calibrate.add_argument("--device", default="cpu")
+    calibrate.add_argument("--json", action="store_true")
+    calibrate.set_defaults(func=_calibrate)
 
     teacher = commands.add_parser("teacher", help="train or show the small trained teachers (synthetic scenes)")
     teacher_kinds = teacher.add_subparsers(dest="action", metavar="ACTION")

@@ -22,10 +22,11 @@ from torch.utils.data import Dataset, Subset
 
 from . import export
 from .recipe import dump_recipe, load_recipe
-from .surgery import min_tokens_set_to, prime_layers, routing_report, set_policy, wrap
+from .calibrate import calibrate_thresholds
+from .surgery import prime_layers, routing_report, set_policy, wrap
 from .teachers.source import resolve_teacher
 
-__all__ = ["convert", "format_summary", "build_datasets", "held_out_split", "calibrate_thresholds", "held_out_report"]
+__all__ = ["convert", "format_summary", "build_datasets", "held_out_split", "held_out_report"]
 
 RUN_FILES = ("recipe.yaml", "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
 
@@ -79,32 +80,6 @@ def held_out_split(samples: Sequence[tuple[int, Sequence[int]]], count: int,
 def _batches(dataset: Dataset, batch_size: int) -> Any:
     for start in range(0, len(dataset), batch_size):
         yield torch.stack([dataset[i]["images"] for i in range(start, min(len(dataset), start + batch_size))])
-
-
-@torch.no_grad()
-def calibrate_thresholds(model: nn.Module, forward: Callable, dataset: Dataset, batch_size: int,
-                         exact_fraction: float, mean_fraction: float) -> tuple[float, float]:
-    """Global thresholds that send about ``exact_fraction`` of the held-out (sample, layer, head)
-    saliencies to exact attention and ``mean_fraction`` to mean pooling.
-
-    The saliencies are the routers' on the teacher's own hidden states: every layer runs exact
-    attention (``exact`` with ``observe``), as the distilled routers saw them in training.
-    """
-    set_policy(model, "exact", observe=True)
-    layers = list(prime_layers(model).values())
-    saliencies = []
-    device = next(model.parameters()).device
-    with min_tokens_set_to(layers, 0):  # saliencies of every sample, however short
-        for images in _batches(dataset, batch_size):
-            forward(model, images.to(device))
-            saliencies += [layer.last_saliency.flatten().float().cpu() for layer in layers]
-    s = torch.cat(saliencies).sort().values
-    never = 1.0 if layers[0].config.saliency == "absolute" else 1e9  # above any saliency: no exact head
-    tau_high = float(torch.quantile(s, 1 - exact_fraction)) if exact_fraction > 0 else never
-    tau_low = float(torch.quantile(s, mean_fraction)) if mean_fraction > 0 else 0.0
-    if tau_low >= tau_high:  # few distinct saliencies: keep the exact share, give up some mean heads
-        tau_low = float(s[s < tau_high].max()) if bool((s < tau_high).any()) else 0.0
-    return tau_low, min(never, tau_high)
 
 
 @torch.no_grad()
@@ -189,7 +164,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
 
     def before_stage(stage: str) -> None:  # stage 2 trains its soft gates at the thresholds that will be exported
         if stage == "stage2" and export_cfg["thresholds"] == "calibrate":
-            tau = calibrate_thresholds(model, adapter.forward, val, cfg["data"]["batch_size"],
+            tau = calibrate_thresholds(model, adapter.forward, _batches(val, cfg["data"]["batch_size"]),
                                        export_cfg["exact_fraction"], export_cfg["mean_fraction"])
             for layer in prime_layers(model).values():
                 layer.config.tau_low, layer.config.tau_high = tau

@@ -23,11 +23,11 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .attention import PrimeAttention
-from .config import PrimeConfig
+from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
 from .policy import RoutedPolicy
 
-__all__ = ["save", "load", "read_artifact", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION"]
+__all__ = ["save", "load", "read_artifact", "set_thresholds", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION"]
 
 CONFIG_NAME = "primeify_config.json"
 WEIGHTS_NAME = "primeify_model.safetensors"
@@ -192,3 +192,15 @@ def load(model: nn.Module, path: str | Path) -> nn.Module:
     artifact.check_against(model, model.primeify_state.backbone, layers)
     artifact.load_into(layers)
     return set_policy(model, "routed")
+
+
+def set_thresholds(path: str | Path, tau_low: float, tau_high: float, record: dict[str, Any]) -> None:
+    """Give every layer of the artifact at ``path`` the thresholds (``tau_low``, ``tau_high``) and keep
+    ``record`` (how they were chosen) in its summary under ``calibration``; the weights are not touched."""
+    artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
+    config_file = artifact.path / CONFIG_NAME
+    meta = json.loads(config_file.read_text())
+    check_thresholds(tau_low, tau_high, artifact.config.saliency)
+    meta["thresholds"] = {p: {"tau_low": tau_low, "tau_high": tau_high} for p in artifact.targets}
+    meta.setdefault("summary", {})["calibration"] = record
+    _atomic_write(config_file, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import primeify
-from primeify.convert import calibrate_thresholds
+from primeify.calibrate import calibrate_thresholds
 
 from helpers import GLOBAL_TARGETS, TinyAlternating
 
@@ -16,7 +16,8 @@ def test_calibration_quantiles_are_of_saliencies_on_the_teachers_hidden_states()
         for layer in primeify.prime_layers(model).values():
             layer.router.gate_out.normal_(std=2.0)
     data = [{"images": torch.randn(2, 9, 32, generator=torch.Generator().manual_seed(i))} for i in range(4)]
-    tau = calibrate_thresholds(model, lambda m, x: {"out": m(x)}, data, 2, exact_fraction=0.25, mean_fraction=0.5)
+    batches = [torch.stack([d["images"] for d in data[i:i + 2]]) for i in (0, 2)]
+    tau = calibrate_thresholds(model, lambda m, x: {"out": m(x)}, batches, exact_fraction=0.25, mean_fraction=0.5)
 
     # Reference: the distill policy lets every layer's exact output flow on and records the routers' saliencies.
     primeify.set_policy(model, "distill")
@@ -50,3 +51,54 @@ def test_stage2_trains_at_the_thresholds_that_are_exported(tmp_path, monkeypatch
     exported = (summary["thresholds"]["tau_low"], summary["thresholds"]["tau_high"])
     assert seen and set(seen) == {exported}
     assert exported != (0.01, 0.2)  # calibrated, not the recipe's fixed pair
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory):
+    from primeify.cli import main
+
+    out = tmp_path_factory.mktemp("calibrate") / "art"
+    fast = ["data.num_scenes=4", "data.val_samples=2", "data.views=3", "data.height=28", "data.width=28",
+            "distill.stage1.epochs=1", "distill.stage2.epochs=1"]
+    assert main(["convert", "--backbone", "pi3", "--out", str(out), *fast]) == 0
+    return out
+
+
+CALIBRATE = ["calibrate", "--backbone", "pi3", "--samples", "3", "--views", "3", "--height", "28", "--width", "28"]
+
+
+def test_calibrate_meets_an_exact_budget_and_writes_the_tradeoff(artifact, capsys):
+    import json
+
+    from primeify.cli import main
+    from primeify.export import read_artifact
+
+    capsys.readouterr()
+    assert main([*CALIBRATE, "--artifact", str(artifact), "--target", "exact=0.25", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["reachable"] and record["chosen"]["mix"]["exact"] <= 0.25
+    assert len(record["explored"]) >= 5  # the trade-off it explored
+    saved = read_artifact(artifact)
+    assert saved.summary["calibration"]["chosen"]["tau_high"] == record["chosen"]["tau_high"]
+    assert {t["tau_high"] for t in saved.thresholds.values()} == {record["chosen"]["tau_high"]}
+    # the cheapest point: no explored row with fewer exact heads met the budget and was passed over
+    assert all(r["mix"]["exact"] >= record["chosen"]["mix"]["exact"] for r in record["explored"]
+               if r["mix"]["exact"] <= 0.25)
+
+
+def test_an_unreachable_target_is_reported_with_the_closest_point_and_changes_nothing(artifact, capsys):
+    from primeify.cli import main
+
+    before = (artifact / "primeify_config.json").read_text()
+    assert main([*CALIBRATE, "--artifact", str(artifact), "--target", "exact=0", "--target", "abs_rel=0"]) == 1
+    err = capsys.readouterr().err
+    assert "no explored point meets exact=0, abs_rel=0; the closest is exact share 0.000" in err
+    assert (artifact / "primeify_config.json").read_text() == before
+
+
+def test_bad_targets_are_usage_errors(artifact, capsys):
+    from primeify.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main([*CALIBRATE, "--artifact", str(artifact), "--target", "exactly=0.1"])
+    assert info.value.code == 2 and "KEY one of exact, auc_drop, abs_rel" in capsys.readouterr().err
