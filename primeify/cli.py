@@ -223,11 +223,22 @@ def _eval(args: argparse.Namespace) -> int:
     if args.artifact is None:
         args.views = args.views or [4, 8, 16]
         return _eval_teacher(args, adapter)
-    if args.views is not None and len(args.views) != 1:
-        raise UsageError("with --artifact, give one view count (--views N)")
-    args.views, args.samples = (args.views or [4])[0], args.samples or 4
+    views, args.samples = args.views or [4], args.samples or 4
     model, teacher = _teacher(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
+    if len(views) > 1:  # the compact table, with the baselines, per view count
+        from .evaluate.table import fidelity_table, format_fidelity_table
+
+        def samples_for(count: int) -> list[dict]:
+            args.views = count
+            return [_with_matching_truth(sample) for sample in _samples(args, adapter, teacher)]
+
+        table = fidelity_table(adapter, model, views, samples_for, device=args.device)
+        table.update(backbone=args.backbone, artifact=str(args.artifact), teacher=teacher["description"])
+        print(json.dumps(table, indent=2) if args.json else f"teacher: {teacher['description']}; {args.samples} samples "
+              f"per view count\n" + format_fidelity_table(table))
+        return 0
+    args.views = views[0]
     samples = [_with_matching_truth(sample) for sample in _samples(args, adapter, teacher)]
     report = evaluate(adapter, model, samples, align=args.align, icp=args.icp, device=args.device)
     report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes",
@@ -355,8 +366,9 @@ def _build_parser() -> argparse.ArgumentParser:
                           "default: synthetic scenes, which always have it")
     evaluate.add_argument("--samples", type=int, help="samples (default 4; without --artifact, the teacher card's "
                           "held-out scene count per view count)")
-    evaluate.add_argument("--views", type=_ints, help="view count (default 4); without --artifact a comma-separated "
-                          "list (default 4,8,16)")
+    evaluate.add_argument("--views", type=_ints, help="view count (default 4), or a comma-separated list: one table "
+                          "row per view count with the random and router+mean baselines (without --artifact: the "
+                          "teacher against trivial baselines, default 4,8,16)")
     evaluate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--align", choices=["frame", "sequence"], default="frame", help="median depth scale per frame or sequence")

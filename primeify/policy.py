@@ -148,7 +148,12 @@ def split_counts(num_heads: int, fractions: tuple[float, float, float]) -> tuple
 
 @dataclass(frozen=True)
 class FixedPolicy:
+    """Each sample's heads split in ``fractions``: the most salient exact, the next surrogate, the rest mean;
+    with ``order="random"`` by a random ranking instead (``seed``): the random-assignment baseline."""
+
     fractions: tuple[float, float, float] = (0.5, 0.42, 0.08)
+    order: str = "saliency"
+    seed: int = 0
     name: ClassVar[str] = "fixed"
 
     def __post_init__(self) -> None:
@@ -158,10 +163,15 @@ class FixedPolicy:
         if abs(sum(fractions) - 1.0) > 1e-6:
             raise ValueError(f"fractions (mean, surrogate, exact) must sum to 1, got {self.fractions} (sum {sum(fractions):.6g})")
         object.__setattr__(self, "fractions", fractions)
+        if self.order not in ("saliency", "random"):
+            raise ValueError(f"order must be 'saliency' or 'random', got {self.order!r}")
 
     def assign(self, saliency: Tensor) -> Tensor:
         """The most salient heads of each sample exact, the next surrogate, the rest mean."""
         _, n_surrogate, n_exact = split_counts(saliency.shape[-1], self.fractions)
+        if self.order == "random":
+            g = torch.Generator().manual_seed(self.seed)
+            saliency = torch.rand(saliency.shape, generator=g).to(saliency.device)
         rank = saliency.argsort(dim=-1, descending=True).argsort(dim=-1)  # (B, H): 0 = most salient
         modes = torch.full_like(rank, MEAN)
         modes[rank < n_exact + n_surrogate] = SURROGATE
@@ -198,7 +208,7 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
                     "modes": BINARY if config.routing == "binary" else ALL_MODES}
     if policy == "soft":
         defaults["temperature"] = config.soft_temperature
-    allowed = set(defaults) | {"fixed": {"fractions"}, "distill": {"peak_weight", "cos_weight"},
+    allowed = set(defaults) | {"fixed": {"fractions", "order", "seed"}, "distill": {"peak_weight", "cos_weight"},
                                "exact": {"observe"}}.get(policy, set())
     unknown = sorted(set(kwargs) - allowed)
     if unknown:

@@ -80,3 +80,11 @@ def test_binary_routing_sends_the_surrogate_band_to_mean_pooling():
     from primeify import PrimeConfig
 
     assert make_policy("routed", PrimeConfig(routing="binary")).modes == ("mean", "exact")
+
+
+def test_random_order_splits_by_the_same_counts_but_ignores_saliency():
+    s = torch.arange(16.0).repeat(64, 1)  # every sample: head 15 most salient
+    modes = FixedPolicy((0.5, 0.25, 0.25), order="random", seed=3).assign(s)
+    assert ((modes == EXACT).sum(-1) == 4).all() and ((modes == SURROGATE).sum(-1) == 4).all()
+    assert (modes[:, 15] == EXACT).float().mean() < 0.6  # saliency-ordered, it would always be exact
+    assert torch.equal(modes, FixedPolicy((0.5, 0.25, 0.25), order="random", seed=3).assign(s))

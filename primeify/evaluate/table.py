@@ -1,0 +1,139 @@
+"""The fidelity table: teacher, Prime and two baselines at the same exact-head share, per view count.
+
+Rows per view count, on the same samples:
+
+- ``teacher``: the wrapped model under the ``exact`` policy (the original function);
+- ``prime``: the ``routed`` policy with the artifact's thresholds;
+- ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``);
+- ``router+mean``: Prime's routers and thresholds, but every surrogate head mean-pooled instead
+  (binary routing): the same exact heads, no surrogate.
+
+Columns: the routing mix; against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
+Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
+predictions as truth, and the mean cosine similarity of the wrapped layers' outputs. Point clouds
+are scored on every ``point_stride``-th pixel in each direction to bound the nearest-neighbour cost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..policy import BINARY
+from ..surgery import prime_layers, routing_report, set_policy
+from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
+
+__all__ = ["ROWS", "fidelity_table", "format_fidelity_table"]
+
+ROWS = ("teacher", "prime", "random", "router+mean")
+
+
+def _scores(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
+            stride: int) -> dict[str, float]:
+    """AbsRel (sequence-aligned), AUC@30 and CD of one sample's predictions (S, ...) against a truth."""
+    out = {"abs_rel": float(depth_metrics(pred["depth"].float(), depth, valid, align="sequence")["abs_rel"])}
+    if extrinsics.shape[0] > 1:
+        out["auc@30"] = float(pose_metrics(pred["extrinsics"].float(), extrinsics)["auc@30"])
+    sub = (slice(None), slice(None, None, stride), slice(None, None, stride))
+    out["cd"] = float(pointcloud_metrics(pred["points"].float()[sub], points[sub], valid[sub])["cd"])
+    return out
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    return {k: sum(r[k] for r in rows) / len(rows) for k in rows[0]} if rows else {}
+
+
+@torch.no_grad()
+def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
+                   point_stride: int = 4, device: str = "cpu") -> dict[str, Any]:
+    """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
+    (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known)."""
+    layers = prime_layers(model)
+    captured: dict[str, Tensor] = {}
+    hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured.__setitem__(p, out))
+             for path, layer in layers.items()]
+    table: dict[str, Any] = {}
+    try:
+        for count in views:
+            samples = samples_for(count)
+            rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": []} for name in ROWS}
+            mixes: dict[str, dict[str, int]] = {name: {"mean": 0, "surrogate": 0, "exact": 0} for name in ROWS}
+            for sample in samples:
+                images = sample["images"][None].to(device)
+                H, W = images.shape[-2:]
+                runs: dict[str, tuple[dict[str, Tensor], dict[str, Tensor]]] = {}
+                set_policy(model, "exact")
+                runs["teacher"] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
+                set_policy(model, "routed")
+                runs["prime"] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
+                report = routing_report(model)
+                heads = {m: sum(r[m] for r in report) for m in ("mean", "surrogate", "exact")}
+                total = sum(heads.values())
+                fractions = tuple(heads[m] / total for m in ("mean", "surrogate", "exact"))
+                _tally(mixes["prime"], report)
+                for name, policy, kwargs in (("random", "fixed", {"fractions": fractions, "order": "random"}),
+                                             ("router+mean", "routed", {"modes": BINARY})):
+                    set_policy(model, policy, **kwargs)  # routed: each layer's own thresholds
+                    runs[name] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
+                    _tally(mixes[name], routing_report(model))
+                teacher_geo, teacher_layers = _first(runs["teacher"][0]), runs["teacher"][1]
+                t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
+                for name, (geo, outs) in runs.items():
+                    geo = _first(geo)
+                    if "depth" in sample:
+                        rows[name]["gt"].append(_scores(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
+                                                        sample["valid"], point_stride))
+                    if name != "teacher":
+                        rows[name]["teacher"].append(_scores(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
+                                                             teacher_geo["points"], t_valid, point_stride))
+                        rows[name]["cosine"].append(sum(float(token_fidelity(outs[p], teacher_layers[p])["cosine"])
+                                                        for p in layers) / len(layers))
+                mixes["teacher"]["exact"] += total
+            table[str(count)] = {name: {"mix": _shares(mixes[name]), "vs_ground_truth": _mean(rows[name]["gt"]),
+                                        "vs_teacher": _mean(rows[name]["teacher"]),
+                                        "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
+                                        if rows[name]["cosine"] else 1.0}
+                                 for name in ROWS}
+            table[str(count)]["samples"] = len(samples)
+    finally:
+        for hook in hooks:
+            hook.remove()
+        set_policy(model, "routed")
+    return {"views": table, "point_stride": point_stride}
+
+
+def _first(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {k: v[0].float().cpu() for k, v in outputs.items()}
+
+
+def _tally(mix: dict[str, int], report: list[dict[str, Any]]) -> None:
+    for row in report:
+        for mode in mix:
+            mix[mode] += row[mode]
+
+
+def _shares(mix: dict[str, int]) -> dict[str, float]:
+    total = max(1, sum(mix.values()))
+    return {k: v / total for k, v in mix.items()}
+
+
+def format_fidelity_table(table: dict[str, Any]) -> str:
+    """One line per view count and row: mix, against ground truth, against the teacher."""
+    head = (f"{'views':>5} {'row':<12} {'mean':>5} {'surr':>5} {'exact':>5} | {'AbsRel':>7} {'AUC@30':>7} {'CD':>7} | "
+            f"{'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
+    lines = [f"{'':>40}| {'against ground truth':^23} | {'against the teacher':^31}", head]
+    for count, rows in table["views"].items():
+        for name in ROWS:
+            r = rows[name]
+            m, gt, te = r["mix"], r["vs_ground_truth"], r["vs_teacher"]
+
+            def cell(d: dict[str, float], key: str) -> str:
+                return f"{d[key]:>7.4f}" if key in d else f"{'-':>7}"
+
+            lines.append(f"{count:>5} {name:<12} {100 * m['mean']:>4.0f}% {100 * m['surrogate']:>4.0f}% "
+                         f"{100 * m['exact']:>4.1f}% | {cell(gt, 'abs_rel')} {cell(gt, 'auc@30')} {cell(gt, 'cd')} | "
+                         f"{cell(te, 'abs_rel')} {cell(te, 'auc@30')} {cell(te, 'cd')} {r['layer_cosine']:>7.4f}")
+    return "\n".join(lines)
