@@ -22,7 +22,7 @@ from torch.utils.data import Dataset, Subset
 
 from . import export
 from .recipe import dump_recipe, load_recipe
-from .calibrate import calibrate_thresholds
+from .calibrate import calibrate_thresholds, choose, explore
 from .surgery import prime_layers, routing_report, set_policy, wrap
 from .teachers.source import resolve_teacher
 
@@ -177,7 +177,17 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
                                "stages": [vars(s) for s in stages]}
     if not distiller.accelerator.is_main_process:
         return summary
-    first = next(iter(prime_layers(model).values())).config  # one global pair: fixed, or calibrated before stage 2
+    floors = {k: export_cfg[f"max_{k}"] for k in ("auc_drop", "abs_rel") if export_cfg[f"max_{k}"] is not None}
+    if floors:  # the fidelity floor needs the trained surrogates: chosen after stage 2, on the held-out samples
+        rows = explore(adapter, model, [val[i]["images"] for i in range(len(val))], export_cfg["mean_fraction"])
+        chosen, reachable = choose(rows, floors)
+        for layer in prime_layers(model).values():
+            layer.config.tau_low, layer.config.tau_high = chosen["tau_low"], chosen["tau_high"]
+        summary["calibration"] = {"targets": floors, "reachable": reachable, "chosen": chosen, "explored": rows}
+        if not reachable:
+            log(f"WARNING: no explored point meets {floors}; exported the closest (exact share "
+                f"{chosen['mix']['exact']:.3f}); see summary.json")
+    first = next(iter(prime_layers(model).values())).config  # one global pair: fixed, or calibrated
     tau = (first.tau_low, first.tau_high)
     summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": tau[0], "tau_high": tau[1]}
     if val is not None:

@@ -111,6 +111,9 @@ SCHEMA: dict[str, Any] = {
         "tau_high": Field(float, 0.2, minimum=0.0),
         "exact_fraction": Field(float, 0.08, minimum=0.0, maximum=1.0),
         "mean_fraction": Field(float, 0.5, minimum=0.0, maximum=1.0),
+        # fidelity floors against the teacher, checked on the held-out samples after stage 2 (primeify calibrate)
+        "max_auc_drop": Field(float, None, minimum=0.0, maximum=1.0, nullable=True),
+        "max_abs_rel": Field(float, None, minimum=0.0, nullable=True),
     },
 }
 
@@ -180,6 +183,8 @@ def validate_recipe(raw: dict[str, Any], source: str = "recipe", backbones: Sequ
     if recipe["surgery"]["saliency"] == "absolute" and isinstance(export["tau_high"], float) and export["tau_high"] > 1:
         errors.append(f"export.tau_high: {export['tau_high']} is above 1, the largest absolute saliency (a probability); "
                       "use surgery.saliency: relative for thresholds in multiples of uniform attention")
+    if (export["max_auc_drop"] is not None or export["max_abs_rel"] is not None) and export["thresholds"] != "calibrate":
+        errors.append("export.max_auc_drop: fidelity floors choose the thresholds; set export.thresholds: calibrate")
     data = recipe["data"]
     if data["source"] == "folder" and not data["path"]:
         errors.append("data.path: required when data.source is 'folder'")

@@ -102,3 +102,16 @@ def test_bad_targets_are_usage_errors(artifact, capsys):
     with pytest.raises(SystemExit) as info:
         main([*CALIBRATE, "--artifact", str(artifact), "--target", "exactly=0.1"])
     assert info.value.code == 2 and "KEY one of exact, auc_drop, abs_rel" in capsys.readouterr().err
+
+
+def test_convert_meets_a_fidelity_floor_named_in_the_recipe(tmp_path):
+    from primeify.convert import convert
+
+    fast = ["data.num_scenes=4", "data.val_samples=2", "data.views=3", "data.height=28", "data.width=28",
+            "distill.stage1.epochs=1", "distill.stage2.epochs=1", "export.thresholds=calibrate", "export.max_abs_rel=0.002"]
+    summary = convert("pi3", tmp_path / "run", overrides=fast, log=lambda line: None)
+    record = summary["calibration"]
+    assert record["reachable"] and record["chosen"]["abs_rel_vs_teacher"] <= 0.002
+    assert summary["thresholds"]["tau_high"] == record["chosen"]["tau_high"]
+    cheaper = [r for r in record["explored"] if r["mix"]["exact"] < record["chosen"]["mix"]["exact"]]
+    assert all(r["abs_rel_vs_teacher"] > 0.002 for r in cheaper)  # nothing cheaper met the floor
