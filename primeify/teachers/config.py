@@ -46,7 +46,8 @@ _LOSS = {
         "camera": Field(float, 1.0, minimum=0.0),
         "depth": Field(float, 1.0, minimum=0.0),
         "points": Field(float, 1.0, minimum=0.0),  # world points (the point head)
-        "gradient": Field(float, 1.0, minimum=0.0),
+        # the gradient-matching term is L1: at 1.0 it pulled the linear dense heads to flat depth maps
+        "gradient": Field(float, 0.1, minimum=0.0),
         "conf_alpha": Field(float, 0.2, minimum=0.0),
     },
     "pi3": {
