@@ -103,6 +103,9 @@ SCHEMA: dict[str, Any] = {
             "mix": Field(str, "surrogate_exact", choices=("surrogate_exact", "all")),
             "target": Field(str, "outputs", choices=("outputs", "layers", "both")),
             "train_exact_projections": Field(bool, False),
+            # the paper fine-tunes surrogate and exact branches only; trained routers would drift towards exact
+            # attention (more exact heads always fit the teacher better) and away from calibrated thresholds
+            "train_routers": Field(bool, False),
         },
     },
     "export": {

@@ -1,26 +1,28 @@
-# The embedded demonstration: a tiny random-weight backbone (pass --backbone) distilled on synthetic
-# scenes in a few minutes on 2 CPU cores. It shows the pipeline, not a useful model.
+# The embedded demonstration: the backbone's shipped trained teacher (a small twin trained on synthetic
+# scenes; backbones without one use a tiny random-weight configuration) distilled on synthetic scenes at
+# the teacher's resolution, in a few minutes on 2 CPU cores. The teachers are small, so their sequences
+# are short: routing is forced on (min_tokens 0) to show what it keeps, not to be faster.
 version: 1
 backbone: vggt
 surgery:
-  router_hidden: 16
-  surrogate_hidden: 16
+  router_hidden: 64
+  surrogate_hidden: 64
   dropout: 0.1
-  min_tokens: 0  # the demo's sequences are short: route them anyway, to show routing
+  min_tokens: 0
 data:
   source: synthetic
-  views: 4
-  num_scenes: 24
-  height: 56
-  width: 56
-  val_samples: 4
+  views: 8
+  num_scenes: 32
+  height: 84
+  width: 112
+  val_samples: 8
   batch_size: 2
 distill:
   seed: 67
   checkpoint_every: 20
   keep_checkpoints: 2
   stage1:
-    epochs: 3
+    epochs: 4
     lr: 3.0e-3
   stage2:
     epochs: 1

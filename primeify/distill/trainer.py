@@ -5,9 +5,10 @@ flows on, so each layer sees the teacher's own hidden states, and every head's r
 surrogate are trained against that layer's exact attention (router and latent losses). One
 forward pass of the model gives all layers' losses.
 
-Stage 2 (joint): the layers run under the ``soft`` policy and the routers and surrogates are
-fine-tuned together so that the model's outputs match the teacher's, the same model run under
-the ``exact`` policy on the same batch (``target: outputs``); or each wrapped layer's output
+Stage 2 (joint): the layers run under the ``soft`` policy and the surrogates (and, when asked,
+the exact branches' projections) are fine-tuned together, the routers frozen as in the paper
+(``train_routers`` unfreezes them), so that the model's outputs match the teacher's: the same
+model run under the ``exact`` policy on the same batch (``target: outputs``); or each wrapped layer's output
 matches the teacher's output of that layer (``layers``); or both. The loss per tensor is the
 mean squared error divided by the teacher tensor's variance, so that outputs of every scale
 count alike. With ``train_exact_projections`` the wrapped layers' q/k/v and output projections
@@ -176,7 +177,11 @@ class Distiller:
                     p.copy_(tuned[name])
 
     def _trainable(self, stage: str, layers: dict[str, PrimeAttention]) -> list[nn.Parameter]:
-        params = [p for layer in layers.values() for p in layer.prime_parameters().values()]
+        """Stage 1: routers and surrogates. Stage 2, as the paper: the surrogate and exact branches (the
+        projections when asked), the routers frozen, so thresholds calibrated before it keep their meaning."""
+        routers = stage == "stage1" or self.cfg["stage2"]["train_routers"]
+        params = [p for layer in layers.values() for name, p in layer.prime_parameters().items()
+                  if routers or not name.startswith("router.")]
         if stage == "stage2":
             params += list(self.projections().values())
         return params

@@ -79,3 +79,16 @@ def test_tuned_projections_never_move_the_teacher(tmp_path):
         assert torch.equal(out, teacher_outputs[0])  # the target stays the original model's
     moved = [name for name, p in distiller.projections().items() if not torch.equal(p, distiller.original_projections[name])]
     assert moved  # while the student's projections were tuned
+
+
+@pytest.mark.parametrize("train_routers", [False, True])
+def test_stage2_freezes_the_routers_unless_asked(tmp_path, train_routers):
+    torch.manual_seed(0)
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0})
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    recipe = validate_recipe({"backbone": "generic", "distill": {"checkpoint_every": 100, "stage1": {"epochs": 0},
+                              "stage2": {"epochs": 2, "lr": 1e-2, "train_routers": train_routers}}})
+    Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert any(".surrogate." in n for n in changed)
+    assert any(".router." in n for n in changed) == train_routers
