@@ -68,7 +68,8 @@ SCHEMA: dict[str, Any] = {
         "dropout": Field(float, 0.1, minimum=0.0, maximum=0.99),
         "targets": Field(list, None, nullable=True),
         "min_tokens": Field(int, 1024, minimum=0),
-        "saliency": Field(str, "absolute", choices=("absolute", "relative")),  # the thresholds' units (PrimeConfig)
+        # the thresholds' units (PrimeConfig): relative ones hold across sequence lengths, absolute ones do not
+        "saliency": Field(str, "relative", choices=("absolute", "relative")),
         # The paper's ablations (PrimeConfig documents each): the defaults are the method itself.
         "routing": Field(str, "three", choices=("three", "binary")),
         "query": Field(str, "pooled", choices=("pooled", "mean")),
@@ -109,7 +110,7 @@ SCHEMA: dict[str, Any] = {
         },
     },
     "export": {
-        "thresholds": Field(str, "fixed", choices=("fixed", "calibrate")),
+        "thresholds": Field(str, "calibrate", choices=("fixed", "calibrate")),
         "tau_low": Field(float, 0.01, minimum=0.0),
         "tau_high": Field(float, 0.2, minimum=0.0),
         "exact_fraction": Field(float, 0.08, minimum=0.0, maximum=1.0),
@@ -183,6 +184,11 @@ def validate_recipe(raw: dict[str, Any], source: str = "recipe", backbones: Sequ
     export = recipe["export"]
     if isinstance(export["tau_low"], float) and isinstance(export["tau_high"], float) and export["tau_low"] >= export["tau_high"]:
         errors.append(f"export.tau_low: must be below export.tau_high ({export['tau_low']} >= {export['tau_high']})")
+    fixed = export["thresholds"] == "fixed" and isinstance(export["tau_high"], float)
+    if fixed and recipe["surgery"]["saliency"] == "relative" and export["tau_high"] <= 1:
+        errors.append(f"export.tau_high: {export['tau_high']} is at most uniform attention in relative units (multiples "
+                      "of 1/N, so above 1); calibrate (export.thresholds: calibrate), give relative thresholds, or use "
+                      "surgery.saliency: absolute for the paper's 0.01 / 0.2")
     if recipe["surgery"]["saliency"] == "absolute" and isinstance(export["tau_high"], float) and export["tau_high"] > 1:
         errors.append(f"export.tau_high: {export['tau_high']} is above 1, the largest absolute saliency (a probability); "
                       "use surgery.saliency: relative for thresholds in multiples of uniform attention")

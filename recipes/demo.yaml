@@ -9,6 +9,7 @@ surgery:
   surrogate_hidden: 64
   dropout: 0.1
   min_tokens: 0
+  saliency: relative  # thresholds in multiples of uniform attention: they hold at every view count
 data:
   source: synthetic
   views: 8

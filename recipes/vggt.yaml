@@ -1,5 +1,7 @@
 # Distil vggt as the paper does (appendix: hidden 64, AdamW lr 1e-3, weight decay 1e-4, dropout 0.1,
-# cosine schedule, seed 67, 10 epochs; thresholds 0.01 / 0.2). Point data.path at image folders.
+# cosine schedule, seed 67, 10 epochs), with thresholds in relative units calibrated on held-out scenes to
+# 8 % exact heads, so that they hold at every sequence length (the paper's absolute 0.01 / 0.2:
+# surgery.saliency=absolute export.thresholds=fixed). Point data.path at image folders of several scenes.
 version: 1
 backbone: vggt
 surgery:
@@ -7,6 +9,7 @@ surgery:
   surrogate_hidden: 64
   dropout: 0.1
   min_tokens: 1024  # below this a routed layer runs exact (crossover of `primeify bench layer --crossover`)
+  saliency: relative
 data:
   source: folder
   path: data/scenes
@@ -32,6 +35,6 @@ distill:
     target: outputs
     train_exact_projections: false
 export:
-  thresholds: fixed
-  tau_low: 0.01
-  tau_high: 0.2
+  thresholds: calibrate
+  exact_fraction: 0.08
+  mean_fraction: 0.5

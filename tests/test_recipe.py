@@ -68,3 +68,11 @@ def test_a_folder_named_like_a_recipe_does_not_shadow_it(tmp_path, monkeypatch):
 def test_fp16_is_refused_since_its_loss_scaling_would_have_to_step_the_optimizer():
     with pytest.raises(RecipeError, match="distill.mixed_precision: 'fp16' is not allowed; allowed: 'auto', 'no', 'bf16'"):
         load_recipe("vggt", ["distill.mixed_precision=fp16"])
+
+
+def test_fixed_relative_thresholds_must_be_above_uniform_and_absolute_ones_at_most_one():
+    with pytest.raises(RecipeError, match="export.tau_high: 0.2 is at most uniform attention in relative units"):
+        load_recipe("vggt", ["export.thresholds=fixed"])  # the paper's 0.01 / 0.2 are absolute
+    assert load_recipe("vggt", ["export.thresholds=fixed", "surgery.saliency=absolute"])["export"]["tau_high"] == 0.2
+    with pytest.raises(RecipeError, match="above 1, the largest absolute saliency"):
+        load_recipe("vggt", ["surgery.saliency=absolute", "export.tau_high=3"])
