@@ -324,6 +324,16 @@ def _bench_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_arguments(parser: argparse.ArgumentParser, result: str, printed: str, overrides: str) -> None:
+    """--out, --resume | --overwrite, --json and key=value overrides of a long run (convert, teacher train)."""
+    parser.add_argument("--out", required=True, help=f"output folder for checkpoints, log and {result}")
+    resume = parser.add_mutually_exclusive_group()
+    resume.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    resume.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    parser.add_argument("--json", action="store_true", help=f"print {printed} as JSON")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help=overrides)
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="primeify", description="Routed mixture-of-heads global attention (VGGT-Prime).")
     parser.add_argument("--version", action="version", version=f"primeify {_version()}")
@@ -341,12 +351,7 @@ def _build_parser() -> argparse.ArgumentParser:
                          "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
     convert.add_argument("--data", help="folder of images, or of scene folders of images")
     convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without weights and data)")
-    convert.add_argument("--out", required=True, help="output folder for checkpoints, logs and the artifact")
-    resume = convert.add_mutually_exclusive_group()
-    resume.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
-    resume.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
-    convert.add_argument("--json", action="store_true", help="print the summary as JSON")
-    convert.add_argument("overrides", nargs="*", metavar="key=value", help="recipe overrides, e.g. distill.stage1.lr=3e-4")
+    _run_arguments(convert, "the artifact", "the summary", "recipe overrides, e.g. distill.stage1.lr=3e-4")
     convert.set_defaults(func=_convert)
 
     inspect = commands.add_parser("inspect", help="show the global-attention targets and what a wrap adds")
@@ -409,12 +414,7 @@ def _build_parser() -> argparse.ArgumentParser:
                                      description="Train a small twin of the backbone on synthetic scenes with exact "
                                      "ground truth; writes model.safetensors and card.json (held-out accuracy) to --out.")
     train.add_argument("--backbone", required=True, choices=list(TEACHER_NAMES))
-    train.add_argument("--out", required=True, help="output folder for checkpoints, log, weights and card")
-    resume = train.add_mutually_exclusive_group()
-    resume.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
-    resume.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
-    train.add_argument("--json", action="store_true", help="print the card as JSON")
-    train.add_argument("overrides", nargs="*", metavar="key=value", help="configuration overrides, e.g. train.steps=100")
+    _run_arguments(train, "weights and card", "the card", "configuration overrides, e.g. train.steps=100")
     train.set_defaults(func=_teacher_train)
     show = teacher_kinds.add_parser("show", help="a teacher's card: configuration, training, held-out accuracy")
     show.add_argument("--backbone", required=True, choices=list(TEACHER_NAMES))

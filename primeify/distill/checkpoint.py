@@ -21,8 +21,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-__all__ = ["save_checkpoint", "load_checkpoint", "list_checkpoints", "latest_checkpoint", "rng_state", "set_rng_state",
-           "append_jsonl", "truncate_jsonl"]
+__all__ = ["save_checkpoint", "checkpoint_all_processes", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
+           "rng_state", "set_rng_state", "append_jsonl", "truncate_jsonl"]
 
 _PATTERN = re.compile(r"checkpoint-(\d+)$")
 
@@ -102,6 +102,18 @@ def save_checkpoint(folder: str | Path, step: int, *, weights: dict[str, Tensor]
     for old in list_checkpoints(folder)[:-keep]:
         shutil.rmtree(old)
     return final
+
+
+def checkpoint_all_processes(accelerator: Any, folder: str | Path, step: int, *, weights: dict[str, Tensor],
+                             optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any], keep: int) -> None:
+    """`save_checkpoint` from the main process with every process's RNG state; all processes wait for it."""
+    from accelerate.utils import gather_object
+
+    rngs = gather_object([rng_state()]) if accelerator.num_processes > 1 else [rng_state()]
+    if accelerator.is_main_process:
+        save_checkpoint(folder, step, weights=weights, optimizer=optimizer, trainer_state=trainer_state,
+                        rng=dict(enumerate(rngs)), keep=keep)
+    accelerator.wait_for_everyone()
 
 
 def load_checkpoint(path: str | Path, rank: int = 0) -> dict[str, Any]:

@@ -38,10 +38,9 @@ from ..policy import ALL_MODES, BINARY, PAPER_STAGE2
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
     append_jsonl,
+    checkpoint_all_processes,
     latest_checkpoint,
     load_checkpoint,
-    rng_state,
-    save_checkpoint,
     set_rng_state,
     truncate_jsonl,
 )
@@ -303,23 +302,13 @@ class Distiller:
                 if step + 1 == total:  # a finished stage resumes at the start of the next one
                     state.update(stage=_next_stage(stage), stage_step=0, history=[], seconds=0.0,
                                  done=[*state["done"], vars(summary)])
-                self._checkpoint(global_step, {names[id(p)]: p for p in params}, optimizer, state)
+                checkpoint_all_processes(acc, self.out_dir, global_step, weights={names[id(p)]: p for p in params},
+                                         optimizer=optimizer, trainer_state=state, keep=self.cfg["keep_checkpoints"])
         bar.close()
         return _summarise(stage, total, history, time.perf_counter() - began)
 
     def _stage_offset(self, stage: str) -> int:
         return sum(self.stage_steps(s) for s in STAGES[:STAGES.index(stage)])
-
-    def _checkpoint(self, global_step: int, weights: dict[str, Tensor], optimizer: torch.optim.Optimizer,
-                    state: dict[str, Any]) -> None:
-        from accelerate.utils import gather_object
-
-        acc = self.accelerator
-        rngs = gather_object([rng_state()]) if acc.num_processes > 1 else [rng_state()]  # every process's dropout RNG
-        if acc.is_main_process:
-            save_checkpoint(self.out_dir, global_step, weights=weights, optimizer=optimizer, trainer_state=state,
-                            rng=dict(enumerate(rngs)), keep=self.cfg["keep_checkpoints"])
-        acc.wait_for_everyone()
 
     def _truncate_log(self, global_step: int) -> None:
         if self.accelerator.is_main_process:

@@ -22,10 +22,9 @@ from torch import Tensor, nn
 from ..data.synthetic import SyntheticScenes
 from ..distill.checkpoint import (
     append_jsonl,
+    checkpoint_all_processes,
     latest_checkpoint,
     load_checkpoint,
-    rng_state,
-    save_checkpoint,
     set_rng_state,
     truncate_jsonl,
 )
@@ -149,7 +148,8 @@ class TeacherTrainer:
             if (step + 1) % t["checkpoint_every"] == 0 or step + 1 == t["steps"]:
                 state = {"step": step + 1, "history": history, "seconds": time.perf_counter() - began,
                          "skipped": skipped, "scheduler": schedule.state_dict()}
-                self._checkpoint(step + 1, optimizer, state)
+                checkpoint_all_processes(acc, self.out_dir, step + 1, weights=self.raw_model.state_dict(),
+                                         optimizer=optimizer, trainer_state=state, keep=t["keep_checkpoints"])
             if on_step is not None:
                 on_step(step + 1)
         bar.close()
@@ -157,13 +157,3 @@ class TeacherTrainer:
         losses = {k: sum(h[k] for h in history) / len(history) for k in history[-1]} if history else {}
         return {"steps": t["steps"], "seconds": time.perf_counter() - began, "skipped_steps": skipped,
                 "final_losses": losses, "processes": acc.num_processes}
-
-    def _checkpoint(self, step: int, optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
-        from accelerate.utils import gather_object
-
-        acc = self.accelerator
-        rngs = gather_object([rng_state()]) if acc.num_processes > 1 else [rng_state()]
-        if acc.is_main_process:
-            save_checkpoint(self.out_dir, step, weights=self.raw_model.state_dict(), optimizer=optimizer,
-                            trainer_state=state, rng=dict(enumerate(rngs)), keep=self.cfg["train"]["keep_checkpoints"])
-        acc.wait_for_everyone()

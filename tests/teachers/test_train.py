@@ -82,7 +82,7 @@ def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
     out = reference[0]
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", "train.lr=0.1"]) == 2
     err = capsys.readouterr().err
-    assert "train.lr (run: 0.0005, given: 0.1)" in err and "keeps its saved configuration" in err
+    assert "train.lr (run: 0.001, given: 0.1)" in err and "keeps its saved configuration" in err
 
 
 def test_a_second_run_into_the_same_folder_is_refused(reference, capsys):
