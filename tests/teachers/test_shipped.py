@@ -1,0 +1,46 @@
+"""The shipped trained teachers: they load, match their cards, and clearly do geometry on held-out scenes."""
+
+import json
+
+import pytest
+
+from primeify.adapters import get_adapter
+from primeify.cli import main
+from primeify.teachers import evaluate_teacher, load_teacher, pretrained, shipped_teacher_dir
+
+BACKBONES = ["vggt", "pi3"]
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
+    model, card = load_teacher(shipped_teacher_dir(backbone), backbone)
+    assert card["weights"]["bytes"] <= 25 * 2**20
+    report = evaluate_teacher(get_adapter(backbone), model, card["config"]["data"], views=(8,))
+    teacher, baseline = report["views"]["8"]["teacher"], report["views"]["8"]["baseline"]
+    for key, value in card["accuracy"]["views"]["8"]["teacher"].items():  # deterministic: the card's own numbers
+        assert teacher[key] == pytest.approx(value, abs=1e-4), key
+    assert teacher["abs_rel_seq"] <= 0.16 and teacher["abs_rel_seq"] <= baseline["abs_rel_seq"] / 3
+    assert teacher["auc@30"] >= 0.40 and baseline["auc@30"] == 0.0
+    assert card["attention"]["selective_share"] > 0.1  # the router has heads to find
+
+
+def test_held_out_scenes_are_not_training_scenes():
+    for backbone in BACKBONES:
+        data = load_teacher(shipped_teacher_dir(backbone))[1]["config"]["data"]
+        assert data["held_out_seed"] != data["seed"]
+
+
+def test_pretrained_and_eval_without_an_artifact_use_the_shipped_teacher(capsys):
+    assert pretrained("pi3").decoder is not None
+    assert main(["eval", "--backbone", "vggt", "--views", "4", "--samples", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["teacher"].startswith("trained synthetic teacher vggt-s")
+    assert set(report["views"]["4"]) == {"teacher", "baseline"}
+
+
+def test_a_backbone_without_a_trained_teacher_says_it_runs_on_random_weights(capsys):
+    assert main(["inspect", "--backbone", "vggt-omega", "--json"]) == 0
+    assert "random-weight" in json.loads(capsys.readouterr().out)["model"]
+    with pytest.raises(SystemExit) as info:
+        main(["eval", "--backbone", "da3"])
+    assert info.value.code == 2 and "no trained da3 teacher ships with primeify" in capsys.readouterr().err
