@@ -240,7 +240,9 @@ class Distiller:
         params = self._trainable(stage, layers)
         for p in params:
             p.requires_grad_(True)
-        names = {id(p): n for n, p in self.raw_model.named_parameters()}
+        # Every weight distillation trains, in every checkpoint: stage 2 freezes the routers stage 1 trained.
+        saved = {**{f"{path}.{n}": p for path, layer in layers.items() for n, p in layer.prime_parameters().items()},
+                 **self.projections()}
         total = self.stage_steps(stage)
         optimizer = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         warmup = cfg["warmup_steps"]
@@ -302,7 +304,7 @@ class Distiller:
                 if step + 1 == total:  # a finished stage resumes at the start of the next one
                     state.update(stage=_next_stage(stage), stage_step=0, history=[], seconds=0.0,
                                  done=[*state["done"], vars(summary)])
-                checkpoint_all_processes(acc, self.out_dir, global_step, weights={names[id(p)]: p for p in params},
+                checkpoint_all_processes(acc, self.out_dir, global_step, weights=saved,
                                          optimizer=optimizer, trainer_state=state, keep=self.cfg["keep_checkpoints"])
         bar.close()
         return _summarise(stage, total, history, time.perf_counter() - began)

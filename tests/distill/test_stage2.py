@@ -92,3 +92,18 @@ def test_stage2_freezes_the_routers_unless_asked(tmp_path, train_routers):
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert any(".surrogate." in n for n in changed)
     assert any(".router." in n for n in changed) == train_routers
+
+
+def test_checkpoints_keep_the_routers_that_stage2_freezes(tmp_path):
+    from primeify.distill.checkpoint import latest_checkpoint, load_checkpoint
+
+    torch.manual_seed(0)
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS})
+    recipe = validate_recipe({"backbone": "generic", "distill": {"checkpoint_every": 1, "stage1": {"epochs": 1},
+                              "stage2": {"epochs": 1}}})
+    Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
+    saved = load_checkpoint(latest_checkpoint(tmp_path))["weights"]
+    assert any(".router." in k for k in saved)
+    for name, p in model.named_parameters():
+        if ".router." in name or ".surrogate." in name:
+            assert torch.equal(saved[name], p.detach()), name
