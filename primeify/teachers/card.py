@@ -46,6 +46,7 @@ def save_teacher(model: nn.Module, cfg: dict[str, Any], folder: str | Path, card
              for k, v in model.state_dict().items()}
     tmp = folder / f".{WEIGHTS_NAME}.tmp"
     save_file(state, tmp, metadata={"format": FORMAT})
+    tmp.chmod(0o644)  # package data, readable by everyone like the rest of the folder
     tmp.replace(folder / WEIGHTS_NAME)
     from .. import __version__
 

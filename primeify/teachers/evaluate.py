@@ -3,7 +3,8 @@
 The scenes are ``SyntheticScenes(seed=held_out_seed)``, a seed no training step draws from, so
 they are scene-disjoint from training. Per view count: depth AbsRel and delta < 1.25 after median
 alignment per frame and per sequence, relative pose RRA@30 / RTA@30 / AUC@30, and point accuracy,
-completeness and the Chamfer distance ``cd`` = acc + comp (the paper's CD) after a similarity alignment. The baselines
+completeness and the Chamfer distance ``cd`` = acc + comp (the paper's CD) after a similarity alignment, on
+every second pixel in each direction (`POINT_STRIDE`). The baselines
 are measured the same way on the same scenes: a constant depth, identity cameras, and the points
 that constant depth gives through the true intrinsics from identity cameras.
 """
@@ -25,6 +26,9 @@ METRICS = ("abs_rel_seq", "delta_seq", "abs_rel_frame", "delta_frame", "rra@30",
            "acc", "comp", "cd")
 
 
+POINT_STRIDE = 2  # point clouds on every 2nd pixel each way: a quarter of the points, the same surfaces
+
+
 def geometry_scores(pred: dict[str, Tensor], sample: dict[str, Tensor]) -> dict[str, float]:
     """Every metric of `METRICS` for one sample; ``pred`` holds ``depth`` (S, H, W), ``extrinsics``
     (S, 3|4, 4) world-to-camera and ``points`` (S, H, W, 3)."""
@@ -34,7 +38,8 @@ def geometry_scores(pred: dict[str, Tensor], sample: dict[str, Tensor]) -> dict[
         d = depth_metrics(pred["depth"], sample["depth"], valid, align=align)
         out[f"abs_rel_{tag}"], out[f"delta_{tag}"] = float(d["abs_rel"]), float(d["delta"])
     out.update({k: float(v) for k, v in pose_metrics(pred["extrinsics"], sample["extrinsics"]).items()})
-    c = pointcloud_metrics(pred["points"], sample["world_points"], valid)
+    sub = (slice(None), slice(None, None, POINT_STRIDE), slice(None, None, POINT_STRIDE))
+    c = pointcloud_metrics(pred["points"][sub], sample["world_points"][sub], valid[sub])
     out.update(acc=float(c["acc"]), comp=float(c["comp"]), cd=float(c["cd"]))
     return out
 
@@ -82,7 +87,7 @@ def format_teacher_table(report: dict[str, Any]) -> str:
     head = f"{'views':>5} {'model':<9}" + "".join(f"{k:>14}" for k in METRICS)
     lines = [f"held-out synthetic scenes: seed {report['seed']}, {report['scenes']} scenes per view count, "
              f"{report['height']}x{report['width']}; depth median-aligned per sequence (seq) or per frame; "
-             "points after a similarity alignment (cd = acc + comp)", head]
+             f"points after a similarity alignment on every {POINT_STRIDE}nd pixel (cd = acc + comp)", head]
     for count, rows in report["views"].items():
         for who in ("teacher", "baseline"):
             lines.append(f"{count:>5} {who:<9}" + "".join(f"{rows[who][k]:>14.4f}" for k in METRICS))
