@@ -77,6 +77,11 @@ class SurrogateAttention(nn.Module):
         nn.init.zeros_(self.fc2_bias)
 
     @property
+    def learns(self) -> bool:
+        """Whether its parameters shape the output (not for the linear-attention and no-residual ablations)."""
+        return self.kind == "mlp" and self.residual
+
+    @property
     def needs_qk(self) -> bool:
         """Whether `forward` needs the pairs' queries and keys (the linear-attention ablation)."""
         return self.kind == "linear"

@@ -180,7 +180,7 @@ class Distiller:
         projections when asked), the routers frozen, so thresholds calibrated before it keep their meaning."""
         routers = stage == "stage1" or self.cfg["stage2"]["train_routers"]
         params = [p for layer in layers.values() for name, p in layer.prime_parameters().items()
-                  if routers or not name.startswith("router.")]
+                  if (routers if name.startswith("router.") else layer.surrogate.learns)]
         if stage == "stage2":
             params += list(self.projections().values())
         return params
@@ -205,6 +205,9 @@ class Distiller:
             inside = state.get("stage") == stage and state.get("stage_step", 0) > 0
             if before_stage is not None and not inside:
                 before_stage(stage)
+            if not self._trainable(stage, prime_layers(self.raw_model)):  # e.g. stage 2 of a parameter-free surrogate
+                summaries.append(StageSummary(stage, 0))
+                continue
             summaries.append(self._run_stage(stage, state if state.get("stage") == stage else {}, summaries))
         self.accelerator.wait_for_everyone()
         set_policy(self.raw_model, "exact")

@@ -107,3 +107,16 @@ def test_checkpoints_keep_the_routers_that_stage2_freezes(tmp_path):
     for name, p in model.named_parameters():
         if ".router." in name or ".surrogate." in name:
             assert torch.equal(saved[name], p.detach()), name
+
+
+@pytest.mark.parametrize("switch", [{"surrogate": "linear"}, {"residual": False}])
+def test_ablations_without_surrogate_parameters_skip_stage2_and_still_train_the_routers(tmp_path, switch):
+    torch.manual_seed(0)
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, **switch})
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    recipe = validate_recipe({"backbone": "generic", "distill": {"checkpoint_every": 100, "stage1": {"epochs": 1},
+                              "stage2": {"epochs": 1}}})
+    stages = Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
+    assert [s.steps for s in stages] == [2, 0]
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed and all(".router." in n for n in changed)
