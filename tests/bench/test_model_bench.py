@@ -61,7 +61,7 @@ def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
     routed = PrimeAttention._routed
 
     def slow_routed(self, *args):  # routing made deliberately slower than exact attention
-        time.sleep(0.01)
+        time.sleep(0.05)  # far above the timing noise of a busy machine
         return routed(self, *args)
 
     monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
@@ -73,7 +73,7 @@ def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
     assert all(r.routed for r in plain) and all(r.prime_s > r.original_s for r in plain)
     calibrated = bench_model(adapter.forward, model, [1, 2], calibrate=True, **kwargs)
     assert not any(r.routed for r in calibrated)
-    # two layers, 10 ms of sleep each, gone from the re-timed (exact) rows
-    assert all(c.prime_s < p.prime_s - 0.01 for c, p in zip(calibrated, plain))
+    # two layers, 50 ms of sleep each, gone from the re-timed (exact) rows
+    assert all(c.prime_s < p.prime_s - 0.05 for c, p in zip(calibrated, plain))
     assert calibrated_min_tokens(calibrated) is None and calibrated_min_tokens(plain) == 9
     assert all(layer.config.min_tokens == 0 for layer in primeify.prime_layers(model).values())  # gate restored
