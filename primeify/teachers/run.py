@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from ..recipe import RecipeError, parse_overrides
+from ..recipe import RecipeError
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 
@@ -42,9 +42,8 @@ def _resolve(backbone: str, out: Path, overrides: Sequence[str], resume: bool, o
             raise FileNotFoundError(f"--resume: {out} holds no teacher run ({CONFIG_NAME} is missing); "
                                     "start one without --resume")
         saved = load_teacher_config(out / CONFIG_NAME, backbone)
-        wanted = _flat(parse_overrides(overrides))
-        have = _flat(saved)
-        changed = [f"{k} (run: {have.get(k)!r}, given: {v!r})" for k, v in wanted.items() if have.get(k) != v]
+        have, wanted = _flat(saved), _flat(teacher_config(backbone, overrides, raw=saved))  # overrides validated, coerced
+        changed = [f"{k} (run: {have[k]!r}, given: {v!r})" for k, v in wanted.items() if have[k] != v]
         if changed:
             raise RecipeError([f"{c}: a resumed run keeps its saved configuration; start a new run to change it"
                                for c in changed], "command line")
