@@ -49,6 +49,7 @@ _LOSS = {
         # the gradient-matching term is L1: at 1.0 it pulled the linear dense heads to flat depth maps
         "gradient": Field(float, 0.1, minimum=0.0),
         "conf_alpha": Field(float, 0.2, minimum=0.0),
+        "log_depth": Field(bool, False),  # regress log depth: relative errors, as AbsRel counts them
     },
     "pi3": {
         "camera": Field(float, 5.0, minimum=0.0),  # relative-pose errors are small numbers: weigh them up

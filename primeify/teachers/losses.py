@@ -4,7 +4,8 @@ VGGT (facebookresearch/vggt, ``training/loss.py``): the scene is expressed in th
 frame and scaled so that the mean distance of its points to that camera is 1. Camera loss: L1 on the
 pose encoding (translation, quaternion, field of view) of every refinement iteration, later ones
 weighted more (gamma 0.6). Depth and world points: confidence-weighted regression
-``c * |err| - alpha * log c`` plus the same weighting on the error's spatial gradient, at two scales.
+``c * |err| - alpha * log c`` plus the same weighting on the error's spatial gradient, at two scales
+(``log_depth``: the depth error in log depth, i.e. relative).
 
 Pi3 (yyfz/Pi3): no reference frame and no scale. Local (camera-frame) points are compared after the
 least-squares scale that best aligns them to the normalised ground truth, with errors divided by the
@@ -100,9 +101,12 @@ def vggt_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dic
     poses = [outputs[k] for k in sorted((k for k in outputs if k.startswith("pose_enc_list.")),
                                         key=lambda k: int(k.rsplit(".", 1)[1]))]
     valid = batch["valid"]
+    depth, depth_gt = outputs["depth"].float(), gt["depth"][..., None]
+    if weights["log_depth"]:
+        depth, depth_gt = depth.clamp_min(1e-6).log(), depth_gt.clamp_min(1e-6).log()
     terms = {
         "camera": _camera_terms(poses, target),
-        "depth": conf_regression(outputs["depth"].float(), gt["depth"][..., None], outputs["depth_conf"].float(), valid,
+        "depth": conf_regression(depth, depth_gt, outputs["depth_conf"].float(), valid,
                                  weights["conf_alpha"], weights["gradient"]),
         "points": conf_regression(outputs["world_points"].float(), gt["points"], outputs["world_points_conf"].float(),
                                   valid, weights["conf_alpha"], weights["gradient"]),

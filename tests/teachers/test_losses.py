@@ -10,7 +10,7 @@ from primeify.data.synthetic import SyntheticScenes
 from primeify.evaluate.poses import extri_intri_to_pose_encoding, to_homogeneous
 from primeify.teachers.losses import normalise_scene, pi3_loss, vggt_loss
 
-VGGT_WEIGHTS = {"camera": 1.0, "depth": 1.0, "points": 1.0, "gradient": 1.0, "conf_alpha": 0.2}
+VGGT_WEIGHTS = {"camera": 1.0, "depth": 1.0, "points": 1.0, "gradient": 1.0, "conf_alpha": 0.2, "log_depth": False}
 PI3_WEIGHTS = {"camera": 1.0, "points": 1.0, "conf": 0.1, "gradient": 1.0}
 
 
@@ -89,3 +89,12 @@ def test_losses_average_per_sample_so_a_split_batch_gives_the_same_loss(batch):
     halves = [vggt_loss({k: v[i:i + 1] for k, v in out.items()}, {k: v[i:i + 1] for k, v in batch.items()},
                         VGGT_WEIGHTS)["total"] for i in range(2)]
     assert_close(whole, (halves[0] + halves[1]) / 2, atol=1e-5, rtol=1e-5)
+
+
+def test_log_depth_errors_are_relative_to_the_depth(batch):
+    gt = normalise_scene(batch)
+    out = _perfect_vggt(batch, gt)
+    assert vggt_loss(out, batch, {**VGGT_WEIGHTS, "log_depth": True})["depth"].item() == pytest.approx(0.0, abs=1e-5)
+    scaled = dict(out, depth=out["depth"] * 1.1)  # 10 % everywhere: log 1.1 at every valid pixel, no gradient
+    loss = vggt_loss(scaled, batch, {**VGGT_WEIGHTS, "log_depth": True})["depth"].item()
+    assert loss == pytest.approx(math.log(1.1), rel=1e-4)
