@@ -10,7 +10,8 @@ Rows per view count, on the same samples:
 
 Columns: the routing mix; against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
 Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
-predictions as truth, and the mean cosine similarity of the wrapped layers' outputs. Point clouds
+predictions as truth, and the cosine similarity of the wrapped layers' outputs (per layer in
+``layer_cosines``, their mean in ``layer_cosine``). Point clouds
 are scored on every ``point_stride``-th pixel in each direction to bound the nearest-neighbour cost.
 """
 
@@ -59,7 +60,8 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
     try:
         for count in views:
             samples = samples_for(count)
-            rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": []} for name in ROWS}
+            rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
+                                                for name in ROWS}
             mixes: dict[str, dict[str, int]] = {name: {"mean": 0, "surrogate": 0, "exact": 0} for name in ROWS}
             for sample in samples:
                 images = sample["images"][None].to(device)
@@ -89,13 +91,15 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
                     if name != "teacher":
                         rows[name]["teacher"].append(_scores(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
                                                              teacher_geo["points"], t_valid, point_stride))
-                        rows[name]["cosine"].append(sum(float(token_fidelity(outs[p], teacher_layers[p])["cosine"])
-                                                        for p in layers) / len(layers))
+                        per_layer = {p: float(token_fidelity(outs[p], teacher_layers[p])["cosine"]) for p in layers}
+                        rows[name]["per_layer"].append(per_layer)
+                        rows[name]["cosine"].append(sum(per_layer.values()) / len(per_layer))
                 mixes["teacher"]["exact"] += total
             table[str(count)] = {name: {"mix": _shares(mixes[name]), "vs_ground_truth": _mean(rows[name]["gt"]),
                                         "vs_teacher": _mean(rows[name]["teacher"]),
                                         "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
-                                        if rows[name]["cosine"] else 1.0}
+                                        if rows[name]["cosine"] else 1.0,
+                                        "layer_cosines": _mean(rows[name]["per_layer"])}
                                  for name in ROWS}
             table[str(count)]["samples"] = len(samples)
     finally:

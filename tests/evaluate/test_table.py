@@ -24,4 +24,7 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
     assert rows["router+mean"]["mix"]["exact"] == pytest.approx(rows["prime"]["mix"]["exact"])
     assert set(rows["prime"]["vs_ground_truth"]) == {"abs_rel", "auc@30", "cd"}
     assert rows["prime"]["vs_teacher"]["auc@30"] <= 1.0 and rows["prime"]["layer_cosine"] < 1.0
+    per_layer = rows["prime"]["layer_cosines"]
+    assert list(per_layer) == adapter.targets(model) and sum(per_layer.values()) / 2 == pytest.approx(
+        rows["prime"]["layer_cosine"])
     assert "router+mean" in format_fidelity_table(table)
