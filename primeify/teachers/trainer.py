@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..adapters.common import flatten_outputs
 from ..data.synthetic import SyntheticScenes
 from ..distill.checkpoint import (
     append_jsonl,
@@ -48,12 +49,6 @@ def training_batch(data: dict[str, Any], step: int, indices: range) -> dict[str,
     scenes = SyntheticScenes(2**31 - 1, views, data["height"], data["width"], seed=data["seed"])
     samples = [scenes[step * data["batch_size"] + i] for i in indices]
     return {k: torch.stack([s[k] for s in samples]) for k in _KEYS}
-
-
-def _flatten(outputs: dict[str, Any]) -> dict[str, Tensor]:
-    from primeify.adapters.common import flatten_outputs
-
-    return flatten_outputs(outputs)
 
 
 class TeacherTrainer:
@@ -119,7 +114,7 @@ class TeacherTrainer:
             batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local))
             batch = {k: v.to(acc.device) for k, v in batch.items()}
             with acc.autocast():
-                outputs = _flatten(model(batch["images"]))
+                outputs = flatten_outputs(model(batch["images"]))
                 terms = self.loss_fn(outputs, batch, self.cfg["loss"])
             acc.backward(terms["total"])
             bad = float(not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params))

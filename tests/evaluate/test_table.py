@@ -1,7 +1,6 @@
 """The fidelity table: Prime and its baselines at the same exact-head share, against truth and teacher."""
 
 import pytest
-import torch
 
 import primeify
 from primeify.adapters import get_adapter
