@@ -9,7 +9,6 @@ random-weight configuration) on synthetic scenes at the teacher's resolution.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -21,14 +20,16 @@ from torch import nn
 from torch.utils.data import Dataset, Subset
 
 from . import export
-from .recipe import dump_recipe, load_recipe
+from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
+from .runs import RUN_RECORD, RunFolder, changed_keys, refuse_changes
 from .calibrate import calibrate_thresholds, choose, explore
 from .surgery import prime_layers, routing_report, set_policy, wrap
 from .teachers.source import resolve_teacher
 
 __all__ = ["convert", "format_summary", "build_datasets", "held_out_split", "held_out_report"]
 
-RUN_FILES = ("recipe.yaml", "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
+RUN_FILES = ("recipe.yaml", RUN_RECORD, "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
+RESULTS = ("summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME)  # only a completed run has them
 
 
 def build_datasets(adapter: Any, data: dict[str, Any], seed: int,
@@ -107,60 +108,100 @@ def held_out_report(model: nn.Module, forward: Callable, dataset: Dataset, batch
             "relative_output_error": sum(errors) / len(errors) if errors else 0.0}
 
 
-def _check_out(out: Path, resume: bool, overwrite: bool) -> list[str]:
-    """The run files already in ``out``; refuses a second run into it without --resume or --overwrite."""
-    existing = [name for name in RUN_FILES if (out / name).exists()]
-    if existing and not (resume or overwrite):
-        raise FileExistsError(f"{out} already holds a run ({', '.join(existing)}); pass --resume to continue it, "
-                              "--overwrite to replace it, or choose another --out")
-    return existing
+def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | None, extra: Sequence[str],
+            demo: bool) -> dict[str, Any]:
+    """The recipe the run uses: resolved anew, or, on --resume, the saved one with only allowed changes."""
+    from primeify.adapters import list_backbones
+
+    name = recipe or ("demo" if demo else backbone)
+    if mode != "resume":
+        return load_recipe(name, extra, backbone=backbone, backbones=list_backbones())
+    saved = load_recipe(folder.config_path, backbones=list_backbones())
+    if saved["backbone"] != backbone:
+        raise RecipeError([f"backbone: the run in {folder.out} distils {saved['backbone']!r}, not {backbone!r}; "
+                           f"resume it with --backbone {saved['backbone']}"], "command line")
+    wanted = (load_recipe(recipe, extra, backbone=backbone, backbones=list_backbones()) if recipe else
+              validate_recipe(merge(saved, parse_overrides(extra)), "command line", list_backbones()))
+    refuse_changes(changed_keys(saved, wanted), str(recipe or "command line"))
+    return wanted
 
 
-def _prepare_out(out: Path, existing: list[str], resume: bool, overwrite: bool) -> None:
-    if overwrite and not resume:
-        for name in existing:
-            path = out / name
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-    out.mkdir(parents=True, exist_ok=True)
+def _teacher(folder: RunFolder, mode: str, adapter: Any, weights: str | Path | None,
+             seed: int) -> tuple[nn.Module, dict[str, Any]]:
+    """The model to distil; on --resume the one the run started from (another --weights is refused)."""
+    saved = folder.read_record().get("teacher") if mode == "resume" else None
+    if saved is not None and weights is not None and str(weights) != saved.get("weights"):
+        raise RecipeError([f"--weights: the run in {folder.out} distils {saved['description']}, not {weights}; "
+                           "resume without --weights"], "command line")
+    model, record = resolve_teacher(adapter, weights, seed=seed, record=saved)
+    if saved is not None and record.get("sha256") != saved.get("sha256"):
+        raise RecipeError([f"--weights: the trained teacher {record['description']} is not the one the run in "
+                           f"{folder.out} started from (its checksum changed); start a new run"], "command line")
+    return model, record
 
 
 def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None, data: str | Path | None = None,
             recipe: str | Path | None = None, overrides: Sequence[str] = (), resume: bool = False,
             overwrite: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Distil ``backbone`` into a Prime artifact in ``out``; returns the summary (also in summary.json)."""
-    from primeify.adapters import get_adapter, list_backbones
+    """Distil ``backbone`` into a Prime artifact in ``out``; returns the summary (also in summary.json).
+
+    Every input is checked before ``out`` changes; see `primeify.runs` for what --resume and --overwrite keep.
+    """
+    from primeify.adapters import get_adapter
 
     began = time.perf_counter()
     adapter = get_adapter(backbone)
-    demo = weights is None and data is None
-    extra = list(overrides) + (["data.source=folder", f"data.path={data}"] if data is not None else [])
-    cfg = load_recipe(recipe or ("demo" if demo else backbone), extra, backbone=backbone, backbones=list_backbones())
-    out = Path(out)
+    folder = RunFolder(out, RUN_FILES, RESULTS, f"primeify convert --backbone {backbone}")
+    mode = folder.check(resume, overwrite)  # on every process, before any of them writes
+    demo = folder.read_record().get("demo", False) if mode == "resume" else weights is None and data is None
     if data is not None and not Path(data).is_dir():
         raise FileNotFoundError(f"--data {data}: no such folder (expected images, or folders of images per scene)")
-    if resume and not (out / "train").is_dir():
-        raise FileNotFoundError(f"--resume: {out} holds no run to resume")
+    extra = list(overrides) + (["data.source=folder", f"data.path={data}"] if data is not None else [])
+    cfg = _recipe(folder, mode, backbone, recipe, extra, demo)
     seed = cfg["distill"]["seed"]
-    model, teacher = resolve_teacher(adapter, weights, seed=seed)
+    model, teacher = _teacher(folder, mode, adapter, weights, seed)
     if demo:
         log(f"DEMONSTRATION: {teacher['description']}, on synthetic scenes (pass --weights and --data for a real run)")
     else:
         log(f"teacher: {teacher['description']}")
     train, val, skipped = build_datasets(adapter, cfg["data"], seed, log)
-    if cfg["export"]["thresholds"] == "calibrate" and val is None:
-        raise ValueError("export.thresholds=calibrate needs held-out samples: set data.val_samples > 0")
-    existing = _check_out(out, resume, overwrite)  # on every process, before any of them writes
+    export_cfg = cfg["export"]
+    if val is None and (export_cfg["thresholds"] == "calibrate" or export_cfg["max_auc_drop"] is not None
+                        or export_cfg["max_abs_rel"] is not None):
+        raise ValueError("export.thresholds=calibrate (and any export.max_* floor) needs held-out samples: set "
+                         "data.val_samples > 0, or export.thresholds=fixed")
     processes = PartialState(cpu=not torch.cuda.is_available())  # cpu=True: torchrun on CPUs means gloo
     if processes.is_main_process:  # only after every input has been checked
-        _prepare_out(out, existing, resume, overwrite)
-        dump_recipe(cfg, out / "recipe.yaml")
+        folder.prepare(mode, log)
+        if mode != "resume":
+            dump_recipe(cfg, folder.config_path)
+            (folder.out / RUN_RECORD).write_text(json.dumps({"backbone": backbone, "demo": demo, "teacher": teacher},
+                                                            indent=2) + "\n")
     processes.wait_for_everyone()
-    wrap(model, backbone, config={**cfg["surgery"], "seed": seed,
-                                  "tau_low": cfg["export"]["tau_low"], "tau_high": cfg["export"]["tau_high"]})
+    summary = {"backbone": backbone, "demo": demo, "teacher": teacher, "train_samples": len(train),
+               "held_out_samples": len(val) if val is not None else 0, "skipped_images": skipped}
+    try:
+        _distil(adapter, model, cfg, train, val, folder, summary, resume=mode == "resume", began=began, log=log)
+    except BaseException:
+        if processes.is_main_process:
+            folder.failed(log)
+        raise
+    if processes.is_main_process:
+        (folder.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        folder.finished()
+    return summary
+
+
+def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset, val: Dataset | None,
+            folder: RunFolder, summary: dict[str, Any], *, resume: bool, began: float,
+            log: Callable[[str], None]) -> None:
+    """Wrap, train both stages, then (on the main process) choose the thresholds and export; results go into
+    ``summary``, which the artifact embeds."""
+    seed, export_cfg = cfg["distill"]["seed"], cfg["export"]
+    wrap(model, cfg["backbone"], config={**cfg["surgery"], "seed": seed,
+                                         "tau_low": export_cfg["tau_low"], "tau_high": export_cfg["tau_high"]})
 
     from .distill.trainer import Distiller
-
-    export_cfg = cfg["export"]
 
     def before_stage(stage: str) -> None:  # stage 2 trains its soft gates at the thresholds that will be exported
         if stage == "stage2" and export_cfg["thresholds"] == "calibrate":
@@ -169,14 +210,13 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
             for layer in prime_layers(model).values():
                 layer.config.tau_low, layer.config.tau_high = tau
 
-    distiller = Distiller(model, adapter.forward, train, cfg["distill"], out / "train", batch_size=cfg["data"]["batch_size"])
-    stages = distiller.fit(resume="latest" if resume else None, before_stage=before_stage)
-    summary: dict[str, Any] = {"backbone": backbone, "demo": demo, "teacher": teacher,
-                               "train_samples": len(train),
-                               "held_out_samples": len(val) if val is not None else 0, "skipped_images": skipped,
-                               "stages": [vars(s) for s in stages]}
+    distiller = Distiller(model, adapter.forward, train, cfg["distill"], folder.out / "train",
+                          batch_size=cfg["data"]["batch_size"])
+    # A resumed run that never reached a checkpoint starts from step 0, with its saved recipe.
+    stages = distiller.fit(resume="latest" if resume and folder.checkpoint() else None, before_stage=before_stage)
+    summary["stages"] = [vars(s) for s in stages]
     if not distiller.accelerator.is_main_process:
-        return summary
+        return
     floors = {k: export_cfg[f"max_{k}"] for k in ("auc_drop", "abs_rel") if export_cfg[f"max_{k}"] is not None}
     if floors:  # the fidelity floor needs the trained surrogates: chosen after stage 2, on the held-out samples
         rows = explore(adapter, model, [val[i]["images"] for i in range(len(val))], export_cfg["mean_fraction"])
@@ -188,17 +228,14 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
             log(f"WARNING: no explored point meets {floors}; exported the closest (exact share "
                 f"{chosen['mix']['exact']:.3f}); see summary.json")
     first = next(iter(prime_layers(model).values())).config  # one global pair: fixed, or calibrated
-    tau = (first.tau_low, first.tau_high)
-    summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": tau[0], "tau_high": tau[1]}
+    summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": first.tau_low, "tau_high": first.tau_high}
     if val is not None:
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])
     summary["seconds"] = time.perf_counter() - began
     set_policy(model, "routed")
     tuned = {k: v.detach().clone() for k, v in distiller.projections().items()}
     with distiller.originals():  # fingerprinted on the original weights; the tuned projections ride along
-        export.save(model, out, summary=summary, tuned_base=tuned)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+        export.save(model, folder.out, summary=summary, tuned_base=tuned)
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -259,6 +259,11 @@ def load_recipe(name_or_path: str | Path, overrides: Sequence[str] = (), *, back
     raw, source = _read(name_or_path)
     extra = parse_overrides(overrides)
     if backbone is not None:
+        said = [(where, v) for where, v in ((source, raw.get("backbone")), ("an override", extra.get("backbone")))
+                if v is not None and v != backbone]
+        if said:
+            raise RecipeError([f"backbone: {where} says {v!r} but --backbone is {backbone!r}; make them agree (or "
+                               "drop the recipe's backbone key)" for where, v in said], source)
         extra["backbone"] = backbone
     return validate_recipe(merge(raw, extra), source, backbones)
 

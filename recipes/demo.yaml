@@ -2,8 +2,7 @@
 # scenes; backbones without one use a tiny random-weight configuration) distilled on synthetic scenes at
 # the teacher's resolution, in a few minutes on 2 CPU cores. The teachers are small, so their sequences
 # are short: routing is forced on (min_tokens 0) to show what it keeps, not to be faster.
-version: 1
-backbone: vggt
+version: 1  # no backbone key: the demonstration runs with any --backbone
 surgery:
   router_hidden: 64
   surrogate_hidden: 64

@@ -9,13 +9,14 @@ BACKBONES = ["vggt", "vggt-omega", "pi3", "da3", "generic"]
 def test_every_shipped_recipe_validates():
     assert {"demo", "vggt", "vggt-omega", "pi3", "da3"} <= set(list_recipes())
     for name in list_recipes():
-        recipe = load_recipe(name, backbones=BACKBONES)
+        recipe = load_recipe(name, backbone="vggt" if name == "demo" else None, backbones=BACKBONES)
         assert recipe["version"] == 1 and recipe["distill"]["stage1"]["lr"] > 0
 
 
 def test_all_errors_reported_at_once_with_dotted_paths_and_suggestions():
     with pytest.raises(RecipeError) as info:
-        load_recipe("demo", ["distill.stage1.lrr=1", "data.views=two", "export.thresholds=auto", "surgery.dropot=0.2"])
+        load_recipe("demo", ["distill.stage1.lrr=1", "data.views=two", "export.thresholds=auto", "surgery.dropot=0.2"],
+                    backbone="vggt")
     errors = info.value.errors
     assert len(errors) == 4
     text = "\n".join(errors)
@@ -62,7 +63,7 @@ def test_unknown_recipe_names_and_bad_overrides():
 def test_a_folder_named_like_a_recipe_does_not_shadow_it(tmp_path, monkeypatch):
     (tmp_path / "demo").mkdir()  # e.g. the output of a previous demo run
     monkeypatch.chdir(tmp_path)
-    assert load_recipe("demo")["data"]["source"] == "synthetic"
+    assert load_recipe("demo", backbone="vggt")["data"]["source"] == "synthetic"
 
 
 def test_fp16_is_refused_since_its_loss_scaling_would_have_to_step_the_optimizer():

@@ -1,15 +1,14 @@
 """`primeify teacher train`: configuration in, a trained teacher folder (weights + card) out.
 
 The run folder holds ``teacher.yaml`` (the resolved configuration), ``train/`` (checkpoints and
-``log.jsonl``) and, once training is done, ``model.safetensors`` and ``card.json``. ``--resume``
-continues from the newest complete checkpoint with the *saved* configuration; an override that
-changes it is refused, naming the key. Every check runs before the folder is touched.
+``log.jsonl``) and, once training is done, ``model.safetensors`` and ``card.json``; `primeify.runs`
+says what ``--resume`` and ``--overwrite`` keep (the saved configuration; the old run until the new
+one completes).
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 
 import torch
 
-from ..recipe import RecipeError
+from ..runs import RunFolder, changed_keys, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 
@@ -28,36 +27,18 @@ RUN_FILES = (CONFIG_NAME, "train", WEIGHTS_NAME, CARD_NAME)
 EVAL_VIEWS = (4, 8, 16)
 
 
-def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
-    return out
-
-
-def _resolve(backbone: str, out: Path, overrides: Sequence[str], resume: bool, overwrite: bool) -> dict[str, Any]:
-    existing = [name for name in RUN_FILES if (out / name).exists()]
-    if resume:
-        if not (out / CONFIG_NAME).is_file():
-            raise FileNotFoundError(f"--resume: {out} holds no teacher run ({CONFIG_NAME} is missing); "
-                                    "start one without --resume")
-        saved = load_teacher_config(out / CONFIG_NAME, backbone)
-        have, wanted = _flat(saved), _flat(teacher_config(backbone, overrides, raw=saved))  # overrides validated, coerced
-        changed = [f"{k} (run: {have[k]!r}, given: {v!r})" for k, v in wanted.items() if have[k] != v]
-        if changed:
-            raise RecipeError([f"{c}: a resumed run keeps its saved configuration; start a new run to change it"
-                               for c in changed], "command line")
-        return saved
-    if existing and not overwrite:
-        raise FileExistsError(f"{out} already holds a teacher run ({', '.join(existing)}); pass --resume to continue "
-                              "it, --overwrite to replace it, or choose another --out")
-    return teacher_config(backbone, overrides)
+def _resolve(backbone: str, folder: RunFolder, mode: str, overrides: Sequence[str]) -> dict[str, Any]:
+    if mode != "resume":
+        return teacher_config(backbone, overrides)
+    saved = load_teacher_config(folder.config_path, backbone)
+    refuse_changes(changed_keys(saved, teacher_config(backbone, overrides, raw=saved)))  # overrides validated, coerced
+    return teacher_config(backbone, overrides, raw=saved)
 
 
 def describe_run(cfg: dict[str, Any]) -> str:
     """The command that reproduces a run of ``cfg``: its differences from the defaults as overrides."""
-    default = _flat(teacher_config(cfg["backbone"]))
-    overrides = [f"{k}={v}" for k, v in _flat(cfg).items() if default.get(k) != v]
+    default = flatten(teacher_config(cfg["backbone"]))
+    overrides = [f"{k}={v}" for k, v in flatten(cfg).items() if default.get(k) != v]
     return " ".join(["primeify teacher train --backbone", cfg["backbone"], "--out DIR", *overrides])
 
 
@@ -66,30 +47,31 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
     """Train ``backbone``'s teacher into ``out``; returns its card (None on processes other than the main one)."""
     from accelerate import PartialState
 
-    out = Path(out)
-    cfg = _resolve(backbone, out, overrides, resume, overwrite)
+    folder = RunFolder(out, RUN_FILES, (WEIGHTS_NAME, CARD_NAME), f"primeify teacher train --backbone {backbone}")
+    mode = folder.check(resume, overwrite)
+    cfg = _resolve(backbone, folder, mode, overrides)
     processes = PartialState(cpu=not torch.cuda.is_available())
     if processes.is_main_process:  # every check has passed
-        if overwrite and not resume:
-            for name in RUN_FILES:
-                path = out / name
-                if path.is_dir():
-                    shutil.rmtree(path)
-                elif path.exists():
-                    path.unlink()
-        out.mkdir(parents=True, exist_ok=True)
-        dump_teacher_config(cfg, out / CONFIG_NAME)
+        folder.prepare(mode, log)
+        dump_teacher_config(cfg, folder.config_path)
     processes.wait_for_everyone()
 
     from .trainer import TeacherTrainer
 
     model = build_model(cfg, seed=cfg["train"]["seed"])
-    trainer = TeacherTrainer(model, cfg, out / "train")
-    summary = trainer.fit(resume=resume)
-    if not trainer.accelerator.is_main_process:
-        return None
-    training = {"command": describe_run(cfg), "seed": cfg["train"]["seed"], **summary}
-    return finish_teacher(model, cfg, out, training, log=log)
+    trainer = TeacherTrainer(model, cfg, folder.out / "train")
+    try:
+        summary = trainer.fit(resume=mode == "resume" and folder.checkpoint() is not None)
+        if not trainer.accelerator.is_main_process:
+            return None
+        training = {"command": describe_run(cfg), "seed": cfg["train"]["seed"], **summary}
+        card = finish_teacher(model, cfg, folder.out, training, log=log)
+    except BaseException:
+        if processes.is_main_process:
+            folder.failed(log)
+        raise
+    folder.finished()
+    return card
 
 
 def finish_teacher(model: torch.nn.Module, cfg: dict[str, Any], out: Path, training: dict[str, Any],

@@ -82,11 +82,11 @@ def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
     out = reference[0]
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", "train.lr=0.1"]) == 2
     err = capsys.readouterr().err
-    assert "train.lr (run: 0.001, given: 0.1)" in err and "keeps its saved configuration" in err
+    assert "train.lr (run: 0.001, given: 0.1)" in err and "keeps what it was started with" in err
     same = ["train.lr=1e-3", "train.steps=24"]  # the saved values, however written, are no change
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", *same]) == 0
 
 
 def test_a_second_run_into_the_same_folder_is_refused(reference, capsys):
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(reference[0]), *TINY]) == 2
-    assert "already holds a teacher run" in capsys.readouterr().err and (reference[0] / "card.json").is_file()
+    assert "already holds a run" in capsys.readouterr().err and (reference[0] / "card.json").is_file()
