@@ -26,7 +26,7 @@ from .calibrate import calibrate_thresholds, choose, explore
 from .surgery import prime_layers, routing_report, set_policy, wrap
 from .teachers.source import resolve_teacher
 
-__all__ = ["convert", "format_summary", "build_datasets", "held_out_split", "held_out_report"]
+__all__ = ["convert", "format_summary", "build_datasets", "size_problem", "held_out_split", "held_out_report"]
 
 RUN_FILES = ("recipe.yaml", RUN_RECORD, "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
 RESULTS = ("summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME)  # only a completed run has them
@@ -46,9 +46,22 @@ def build_datasets(adapter: Any, data: dict[str, Any], seed: int,
     from .data.folders import ImageSequences
 
     full = ImageSequences(data["path"], data["views"], sampling=data["sampling"], stride=data["stride"], seed=seed,
-                          preprocess=adapter.preprocess)
+                          preprocess=adapter.preprocess, check_size=lambda h, w: size_problem(adapter, h, w))
     train_idx, val_idx = held_out_split(full.samples, data["val_samples"], log)
     return Subset(full, train_idx), Subset(full, val_idx) if val_idx else None, [str(p) for p in full.skipped]
+
+
+def size_problem(adapter: Any, height: int, width: int) -> str | None:
+    """Why ``adapter``'s preprocessing cannot take a ``height`` x ``width`` image, or None if it can."""
+    p = adapter.patch_size
+    try:
+        h, w = adapter.target_size(height, width)
+    except (ValueError, ZeroDivisionError) as exc:
+        return f"{width}x{height} pixels: {adapter.name}'s preprocessing refuses it ({exc})"
+    if min(h, w) < p:
+        return (f"{width}x{height} pixels would become {w}x{h} for {adapter.name}, less than one {p}-pixel patch "
+                "across; crop or pad it to a less extreme aspect ratio")
+    return None
 
 
 def held_out_split(samples: Sequence[tuple[int, Sequence[int]]], count: int,
@@ -252,6 +265,6 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines.append(f"  routing on {summary['held_out_samples']} held-out samples: {mix}; "
                      f"relative output error {held['relative_output_error']:.4f}")
     if summary["skipped_images"]:
-        lines.append(f"  skipped {len(summary['skipped_images'])} unreadable images (see summary.json)")
+        lines.append(f"  skipped {len(summary['skipped_images'])} unreadable or unusable images (see the warnings and summary.json)")
     lines.append(f"  {summary['train_samples']} training samples, {summary['seconds']:.1f} s")
     return "\n".join(lines)

@@ -163,3 +163,29 @@ def test_an_artifact_with_tuned_projections_loads_onto_the_original_weights(tmp_
     assert meta["tuned_base"] and all(".base.qkv." in k or ".base.proj." in k for k in meta["tuned_base"])
     state = model.state_dict()
     assert any(not torch.equal(state[k], before[k.replace(".base.", ".")]) for k in meta["tuned_base"])
+
+
+def test_an_image_the_backbone_cannot_take_is_skipped_before_training_with_its_reason(tmp_path, capsys):
+    from PIL import Image
+
+    data = tmp_path / "scenes"
+    write_images(data / "a", 6)
+    write_images(data / "b", 6)
+    Image.new("RGB", (2000, 20)).save(data / "a" / "frame_099.png")  # 518 x 0 after VGGT's resize
+    out = tmp_path / "run"
+    with pytest.warns(UserWarning, match=r"frame_099.png: 2000x20 pixels would become 518x0 for vggt"):
+        code = main(["convert", "--backbone", "vggt", "--data", str(data), "--out", str(out), "--recipe", "demo",
+                     "data.views=2", "data.val_samples=1", "distill.stage1.epochs=1", "distill.stage2.epochs=1"])
+    assert code == 0, capsys.readouterr().err
+    assert any(p.endswith("frame_099.png") for p in json.loads((out / "summary.json").read_text())["skipped_images"])
+
+
+def test_frames_of_different_sizes_in_a_scene_are_named_in_a_warning(tmp_path):
+    from PIL import Image
+
+    from primeify.data.folders import ImageSequences
+
+    write_images(tmp_path / "a", 3)
+    Image.new("RGB", (40, 30)).save(tmp_path / "a" / "frame_003.png")
+    with pytest.warns(UserWarning, match=r"scene 'a': its frames have 2 sizes \(28x28 and 40x30"):
+        ImageSequences(tmp_path / "a", views=2)

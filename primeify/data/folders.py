@@ -15,6 +15,10 @@ read: no dependency decodes them; extract their frames first, e.g. ``ffmpeg -i c
 Bad input:
 
 - a missing or empty root, or videos only: an error naming the path and what was expected;
+- an image of a size the backbone cannot take (``check_size``, e.g. 20 x 2000 pixels, which the
+  preprocessing would shrink below one patch): skipped the same way, the warning giving the reason;
+- frames of different sizes within a scene: a warning; each is preprocessed, then resized to the
+  first frame's size;
 - an unreadable image: skipped with a warning, its path appended to ``dataset.skipped`` (images are
   checked when the dataset is built; one that fails only when decoded is replaced in its sample by the
   nearest unused frame; in DataLoader workers that is warned but not recorded in the main process);
@@ -103,15 +107,14 @@ class _Scene:
     bad: set[int] = field(default_factory=set)  # frames that failed to decode after the check
 
 
-def _readable(path: Path) -> int | None:
-    """Number of frames if Pillow can read ``path`` (1 for a still image), else None."""
+def _readable(path: Path) -> tuple[int, tuple[int, int]] | None:
+    """(number of frames, (height, width)) if Pillow can read ``path`` (1 frame for a still image), else None."""
     try:
         with Image.open(path) as img:
             img.verify()  # must come first: it leaves the file unusable for anything else
-        if path.suffix.lower() != _GIF:
-            return 1
         with Image.open(path) as img:
-            return getattr(img, "n_frames", 1)
+            frames = getattr(img, "n_frames", 1) if path.suffix.lower() == _GIF else 1
+            return frames, (img.height, img.width)
     except Exception:  # Pillow raises OSError, SyntaxError, ValueError, struct.error... for broken files
         return None
 
@@ -151,9 +154,11 @@ class ImageSequences(Dataset):
             different sizes are preprocessed one by one and resized to the first frame's size.
         samples_per_scene: ``"stride"``: at most this many windows per scene (default: all);
             ``"random"``: this many subsets per scene (default: frames // views, at least 1).
+        check_size: ``(height, width) -> reason or None``: images with a reason (say, too thin for the
+            backbone's preprocessing) are skipped like unreadable ones, before any training.
 
     Attributes:
-        skipped: paths of unreadable images that were left out.
+        skipped: paths of unreadable (or `check_size`-refused) images that were left out.
         skipped_scenes: names of scenes with too few frames that were left out.
         samples: (scene index, frame indices) of each item.
 
@@ -163,14 +168,15 @@ class ImageSequences(Dataset):
     """
 
     def __init__(self, root: str | Path, views: int, sampling: str = "stride", stride: int = 1, seed: int = 0,
-                 preprocess: Callable[[Tensor], Tensor] | None = None, samples_per_scene: int | None = None) -> None:
+                 preprocess: Callable[[Tensor], Tensor] | None = None, samples_per_scene: int | None = None,
+                 check_size: Callable[[int, int], str | None] | None = None) -> None:
         if sampling not in ("stride", "random"):
             raise ValueError(f"sampling must be 'stride' or 'random', got {sampling!r}")
         if views < 1 or stride < 1 or (samples_per_scene is not None and samples_per_scene < 1):
             raise ValueError(f"views, stride and samples_per_scene must be >= 1, "
                              f"got {views}, {stride}, {samples_per_scene}")
         self.root, self.views, self.sampling, self.stride, self.seed = Path(root), views, sampling, stride, seed
-        self.preprocess = preprocess
+        self.preprocess, self.check_size = preprocess, check_size
         self.skipped: list[str] = []
         self.skipped_scenes: list[str] = []
         self.scenes = self._usable(self._discover())
@@ -207,17 +213,33 @@ class ImageSequences(Dataset):
                           f"frames first, e.g. `ffmpeg -i {videos[0].name} frames/%05d.jpg`", stacklevel=3)
         return scenes
 
-    def _skip(self, path: Path) -> None:
-        warnings.warn(f"skipping unreadable image {path}")
+    def _skip(self, path: Path, reason: str = "unreadable") -> None:
+        warnings.warn(f"skipping image {path}: {reason}")
         self.skipped.append(str(path))
 
+    def _checked(self, path: Path) -> tuple[int, tuple[int, int]] | None:
+        """`_readable`'s answer for an image the backbone can take; skips (with the reason) one it cannot."""
+        found = _readable(path)
+        if found is None:
+            self._skip(path)
+            return None
+        reason = self.check_size(*found[1]) if self.check_size else None
+        if reason:
+            self._skip(path, reason)
+            return None
+        return found
+
     def _folder_scene(self, folder: Path, name: str) -> _Scene:
-        frames = []
+        frames, sizes = [], set()
         for path in _listdir(folder, IMAGE_EXTENSIONS):
-            if _readable(path) is None:
-                self._skip(path)
-            else:
+            found = self._checked(path)
+            if found is not None:
                 frames.append((path, None))
+                sizes.add(found[1])
+        if len(sizes) > 1:
+            shown = " and ".join(f"{w}x{h}" for h, w in sorted(sizes)[:2])
+            warnings.warn(f"scene {name!r}: its frames have {len(sizes)} sizes ({shown}, ...); each frame is "
+                          "preprocessed on its own, then resized to the first frame's size", stacklevel=3)
         scene = _Scene(name, frames)
         if (folder / "cameras.json").is_file():
             scene.cameras = _read_cameras(folder / "cameras.json", [p.name for p, _ in frames])
@@ -230,11 +252,8 @@ class ImageSequences(Dataset):
         return scene
 
     def _gif_scene(self, path: Path, name: str) -> _Scene:
-        count = _readable(path)
-        if count is None:
-            self._skip(path)
-            count = 0
-        return _Scene(name, [(path, k) for k in range(count)])
+        found = self._checked(path)
+        return _Scene(name, [(path, k) for k in range(found[0] if found else 0)])
 
     def _usable(self, scenes: list[_Scene]) -> list[_Scene]:
         """The scenes with enough frames for one sample; warn about the others, or raise if none is."""

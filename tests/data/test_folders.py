@@ -90,9 +90,11 @@ def test_preprocess_gets_the_stack(tmp_path):
 def test_frames_of_different_sizes(tmp_path):
     _write(tmp_path, ["a.png"], size=(12, 16))
     _write(tmp_path, ["b.png"], size=(20, 24), seed=1)
-    x = ImageSequences(tmp_path, views=2)[0]
+    with pytest.warns(UserWarning, match="its frames have 2 sizes"):
+        x = ImageSequences(tmp_path, views=2)[0]
     assert x["images"].shape == (2, 3, 12, 16) and x["sizes"].tolist() == [[12, 16], [20, 24]]
-    x = ImageSequences(tmp_path, views=2, preprocess=lambda im: center_crop(im, (10, 10)))[0]
+    with pytest.warns(UserWarning, match="its frames have 2 sizes"):
+        x = ImageSequences(tmp_path, views=2, preprocess=lambda im: center_crop(im, (10, 10)))[0]
     assert x["images"].shape == (2, 3, 10, 10)
 
 
