@@ -12,7 +12,9 @@ import torch
 from torch import nn
 
 import primeify
+from primeify.calibrate import calibrate_thresholds
 from primeify.distill.trainer import Distiller
+from primeify.export import set_thresholds
 from primeify.recipe import validate_recipe
 from primeify.reference import ReferenceAttention
 
@@ -31,19 +33,48 @@ class TinyViT(nn.Module):
         return x
 
 
+def sharpen(attn: ReferenceAttention, heads: list[int], factor: float) -> None:
+    """Scale the q and k rows of ``heads``: their attention becomes selective, as trained heads often are
+    (a random model's heads all attend almost uniformly, and a router rightly sends them all to mean pooling)."""
+    d = attn.head_dim
+    with torch.no_grad():
+        for h in heads:
+            for part in (0, 1):  # the qkv rows are [q | k | v], heads contiguous
+                attn.qkv.weight[part * attn.num_heads * d + h * d:part * attn.num_heads * d + (h + 1) * d] *= factor
+
+
 torch.manual_seed(0)
 model = TinyViT().eval()
-primeify.wrap(model, "generic", config={"targets": [r"re:blocks\.\d*[13]\.attn"]})
-data = [{"images": torch.randn(256, 64, generator=torch.Generator().manual_seed(i))} for i in range(16)]  # your batches
+sharpen(model.blocks[1]["attn"], [0, 1], 6.0)
+sharpen(model.blocks[3]["attn"], [2], 6.0)
+centres = torch.randn(8, 64, generator=torch.Generator().manual_seed(99)) * 2  # tokens in 8 clusters: structure to find
+
+
+def batch(i: int) -> dict[str, torch.Tensor]:  # your data
+    g = torch.Generator().manual_seed(i)
+    return {"images": centres[torch.randint(0, 8, (256,), generator=g)] + 0.5 * torch.randn(256, 64, generator=g)}
+
+
+forward = lambda m, x: {"out": m(x)}  # noqa: E731 (how primeify calls your model: inputs -> dict of outputs)
+# Relative saliency (multiples of uniform attention) and thresholds calibrated on held-out inputs: a quarter of
+# the heads exact, half on mean pooling, the rest on the learned surrogate.
+primeify.wrap(model, "generic", config={"targets": [r"re:blocks\.\d*[13]\.attn"], "saliency": "relative"})
+data, held_out = [batch(i) for i in range(16)], [batch(100 + i)["images"][None] for i in range(4)]
 recipe = validate_recipe({"backbone": "generic", "distill": {"stage1": {"epochs": 3}, "stage2": {"epochs": 1}}})
 
 with tempfile.TemporaryDirectory() as out:
-    stages = Distiller(model, lambda m, x: {"out": m(x)}, data, recipe["distill"], out, batch_size=4).fit()
+    stages = Distiller(model, forward, data, recipe["distill"], out, batch_size=4).fit()
     print({s.name: s.losses for s in stages})
+    tau = calibrate_thresholds(model, forward, held_out, exact_fraction=0.25, mean_fraction=0.5)
     primeify.save(model, out + "/artifact")  # routers and surrogates only: safetensors + JSON
+    set_thresholds(out + "/artifact", *tau, record={"exact_fraction": 0.25, "mean_fraction": 0.5})
 
     torch.manual_seed(0)  # the same base weights, as when you load your checkpoint again
-    fresh = primeify.wrap(TinyViT().eval(), artifact=out + "/artifact")  # routed policy, frozen thresholds
+    fresh = TinyViT().eval()
+    sharpen(fresh.blocks[1]["attn"], [0, 1], 6.0)
+    sharpen(fresh.blocks[3]["attn"], [2], 6.0)
+    fresh = primeify.wrap(fresh, artifact=out + "/artifact")  # routed policy, frozen thresholds
 with torch.no_grad():
-    fresh(data[0]["images"][None])
+    fresh(held_out[0])
+print(f"thresholds (relative saliency): tau_low {tau[0]:.3g}, tau_high {tau[1]:.3g}")
 print(primeify.format_routing_report(primeify.routing_report(fresh)))

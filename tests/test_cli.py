@@ -1,6 +1,10 @@
 import json
+import re
+import shlex
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -55,13 +59,26 @@ def test_bench_model_needs_one_routing_source(capsys):
     assert exit_info.value.code == 2 and "exactly one of --artifact" in capsys.readouterr().err
 
 
-def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower(capsys):
-    assert main(["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "3",
-                 "--warmup", "1", "--height", "28", "--width", "28", "--no-flops", "--json"]) == 0
+def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower(capsys, monkeypatch):
+    import time
+
+    from primeify.attention import PrimeAttention
+
+    routed = PrimeAttention._routed
+
+    def slow_routed(self, *args):  # routing made far slower than exact attention: calibration must notice
+        time.sleep(0.05)
+        return routed(self, *args)
+
+    monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
+    argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "2",
+            "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json"]
+    assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["min_tokens_calibrated"]
-    for row in report["rows"]:
-        assert not row["routed"] or row["prime_s"] <= row["original_s"]
+    assert report["min_tokens_calibrated"] and not any(row["routed"] for row in report["rows"])
+    assert main([*argv, "--min-tokens", "0"]) == 0  # without calibration the slow routing shows
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert all(row["routed"] and row["prime_s"] > row["original_s"] for row in rows)
 
 
 def test_bench_can_skip_heads_in_both_models(capsys):
@@ -72,3 +89,80 @@ def test_bench_can_skip_heads_in_both_models(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main([*argv, "--without", "pointhead"])
     assert exit_info.value.code == 2 and "it has aggregator, camera_head" in capsys.readouterr().err
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job ignores SIGINT, and so would its children
+
+
+def interrupt(command, out, checkpoint):
+    """``primeify COMMAND`` in a subprocess, sent SIGINT once ``checkpoint`` of its run exists: (exit code, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-m", "primeify", *command], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+    deadline = time.time() + 300
+    while not (out / "train" / checkpoint / "trainer_state.json").exists():
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    return proc.wait(timeout=120), proc.stderr.read()
+
+
+def assert_one_line_with_the_resume_command(code, err, out, command, where):
+    from primeify.distill.checkpoint import latest_checkpoint
+
+    assert code == 130 and "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    line = err.strip().splitlines()[-1]
+    resume = shlex.join(["primeify", *command, "--resume"])
+    match = re.fullmatch(rf"primeify: interrupted at {where} step \d+/\d+; `{re.escape(resume)}` continues the run "
+                         r"from (checkpoint-\d+)", line)
+    assert match, line
+    assert match.group(1) == latest_checkpoint(out / "train").name
+    assert not list((out / "train").glob(".*"))  # no half-written checkpoint left
+
+
+def test_sigint_during_convert_prints_where_it_stopped_and_how_to_resume(tmp_path):
+    out = tmp_path / "run"
+    command = ["convert", "--backbone", "vggt", "--out", str(out), "data.views=2", "data.num_scenes=8",
+               "data.val_samples=2", "distill.checkpoint_every=2", "distill.stage1.epochs=100"]
+    code, err = interrupt(command, out, "checkpoint-4")
+    assert_one_line_with_the_resume_command(code, err, out, command, "stage1")
+
+
+def test_sigint_during_teacher_train_prints_where_it_stopped_and_how_to_resume(tmp_path):
+    out = tmp_path / "teacher"
+    command = ["teacher", "train", "--backbone", "vggt", "--out", str(out), "model.embed_dim=32", "model.num_heads=2",
+               "model.depth=1", "data.height=28", "data.width=28", "data.min_views=2", "data.max_views=3",
+               "train.checkpoint_every=2", "train.steps=100000"]
+    code, err = interrupt(command, out, "checkpoint-4")
+    assert_one_line_with_the_resume_command(code, err, out, command, "teacher vggt-s")
+
+
+@pytest.mark.parametrize("command", [["eval", "--backbone", "vggt"],
+                                     ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1"]])
+def test_plot_without_matplotlib_exits_2_before_any_work(command, monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--plot", str(tmp_path / "figure.png")])
+    out, err = capsys.readouterr()
+    assert exit_info.value.code == 2 and out == ""  # nothing ran
+    assert "--plot needs matplotlib" in err and "pip install 'primeify[plots]'" in err
+
+
+@pytest.mark.parametrize("command", [["convert", "--out", "OUT"], ["inspect"], ["bench", "--fractions", "0.5,0.25,0.25"]])
+def test_generic_backbone_on_the_command_line_points_to_the_python_api(command, tmp_path, capsys):
+    command = [str(tmp_path / "run") if word == "OUT" else word for word in command]
+    with pytest.raises(SystemExit) as exit_info:
+        main([command[0], "--backbone", "generic", *command[1:]])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "no built-in architecture" in err and "primeify.wrap(model, 'generic'" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_verbose_is_taken_before_and_after_the_command():
+    from primeify.cli import _build_parser
+
+    parser = _build_parser()
+    assert parser.parse_args(["--verbose", "recipes", "list"]).verbose
+    assert parser.parse_args(["recipes", "list", "-v"]).verbose
+    assert parser.parse_args(["bench", "layer", "--verbose"]).verbose
+    assert not hasattr(parser.parse_args(["recipes", "list"]), "verbose")

@@ -13,4 +13,8 @@ EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.py"
 def test_example_runs(script):
     result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "total" in result.stdout  # every example ends with a routing report
+    total = [line.split() for line in result.stdout.splitlines() if line.startswith("total")]
+    assert total, "every example ends with a routing report"
+    mean, surrogate, exact = map(int, total[-1][1:4])
+    if script.name == "distill_your_model.py":  # its calibrated thresholds route: no mode takes every head
+        assert exact > 0 and mean > 0 and exact + surrogate + mean > max(mean, surrogate, exact)

@@ -66,5 +66,5 @@ def test_eval_command_on_a_demo_artifact(tmp_path, capsys):
 
 
 def test_eval_refuses_a_missing_artifact(tmp_path, capsys):
-    assert main(["eval", "--backbone", "vggt", "--artifact", str(tmp_path / "none")]) in (1, 2)
-    assert "is missing" in capsys.readouterr().err
+    assert main(["eval", "--backbone", "vggt", "--artifact", str(tmp_path / "none")]) == 2
+    assert "is not a primeify artifact: primeify_config.json is missing" in capsys.readouterr().err
