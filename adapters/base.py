@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from primeify.errors import BackboneMismatchError, TargetNotFoundError
+from primeify.errors import BackboneMismatchError, TargetNotFoundError, WeightsError
 from primeify.spec import AttentionSpec
 
 __all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream"]
@@ -132,16 +132,38 @@ def read_state_dict(path: str | Path, names: Sequence[str] = ("model.safetensors
         path = found[0]
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(path)
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = _read_safetensors(path) if path.suffix == ".safetensors" else _read_torch(path)
     if isinstance(state, dict) and isinstance(state.get("model"), dict):  # {"model": state_dict, ...}
         state = state["model"]
     if not isinstance(state, dict):
         raise BackboneMismatchError(f"{path} holds a {type(state).__name__}, not a state dict")
     return state
+
+
+_REDO = "download or save it again (torch.save(model.state_dict(), path) or safetensors), or pass another --weights"
+
+
+def _read_safetensors(path: Path) -> dict[str, Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(path)
+    except (SafetensorError, OSError) as exc:
+        raise WeightsError(f"{path} is not a readable safetensors file ({exc}): it is truncated, damaged or of "
+                           f"another format; {_REDO}") from exc
+
+
+def _read_torch(path: Path) -> Any:
+    """``torch.load(weights_only=True)``; whatever it raises (pickle, zip or key errors alike) means the file is
+    not a checkpoint it can read."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise WeightsError(f"{path} is not a PyTorch checkpoint that torch.load(weights_only=True) can read "
+                           f"({type(exc).__name__}: {reason}): it is truncated, damaged, not a checkpoint, or holds "
+                           f"pickled objects other than tensors; {_REDO}") from exc
 
 
 def load_weights(model: nn.Module, state: dict[str, Tensor], source: str, backbone: str) -> nn.Module:

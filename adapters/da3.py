@@ -19,14 +19,17 @@ ignores it. The network expects ImageNet-normalised images; `forward` normalises
 from __future__ import annotations
 
 import json
+import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from primeify.data.preprocess import resize
-from primeify.errors import BackboneMismatchError
+from primeify.errors import BackboneMismatchError, WeightsError
 from primeify.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict
@@ -87,6 +90,10 @@ class DA3Adapter(Adapter):
     special_tokens = 1  # cls, overwritten by a camera token at alt_start
     default_resolution = (504, 504)  # 36 x 36 patches + 1 = 1297 tokens
     resolution = 504  # the longest side of upstream's default "upper_bound_resize"
+
+    def __init__(self, preset: str | None = None) -> None:
+        """``preset``: the upstream preset `build` gives a checkpoint that does not name its own (``--preset``)."""
+        self.preset = preset
 
     # -- the module tree -------------------------------------------------------------------------
     def detect(self, model: nn.Module) -> bool:
@@ -177,13 +184,15 @@ class DA3Adapter(Adapter):
                 dict file (``.safetensors`` / ``.pt``) together with ``preset``. Keys may carry the wrapper's
                 ``model.`` prefix or not.
             preset: the upstream preset (``da3-small``, ...); needed when the folder has no config.json.
+                Defaults to the adapter's own (``DA3Adapter(preset=...)``, the CLI's ``--preset``).
 
         Raises:
             ImportError: depth-anything-3 is not installed (names the install command).
             ValueError: the preset is missing, unknown, or contradicts config.json.
+            WeightsError: the checkpoint file or its config.json is unreadable.
             BackboneMismatchError: the checkpoint is of another backbone or size.
         """
-        preset = _preset(Path(weights), preset)
+        preset = _preset(Path(weights), preset or self.preset)
         state = read_state_dict(weights, ("model.safetensors", "model.pt"))
         if state and all(key.startswith("model.") for key in state):  # saved from the DepthAnything3 wrapper
             state = {key[len("model."):]: value for key, value in state.items()}
@@ -192,8 +201,11 @@ class DA3Adapter(Adapter):
 
     def _network(self, preset: str) -> nn.Module:
         """A randomly initialised upstream network of ``preset``, built from its config without the hub."""
-        cfg = import_upstream("depth_anything_3.cfg", self.install, self.name)
+        with warnings.catch_warnings():  # upstream's own deprecated omegaconf call: nothing a user can act on
+            warnings.filterwarnings("ignore", r"register_new_resolver\(\) is deprecated", UserWarning)
+            cfg = import_upstream("depth_anything_3.cfg", self.install, self.name)
         registry = import_upstream("depth_anything_3.registry", self.install, self.name).MODEL_REGISTRY
+        _log_through_logging(import_upstream("depth_anything_3.utils.logger", self.install, self.name).logger)
         if preset not in registry:
             raise ValueError(f"unknown Depth Anything 3 preset {preset!r}; known: {', '.join(registry)}")
         return cfg.create_object(cfg.load_config(registry[preset]))
@@ -216,12 +228,48 @@ def _with_tied_aliases(model: nn.Module, state: dict[str, Tensor]) -> dict[str, 
     return state
 
 
+_UPSTREAM_LEVELS = {"ERROR": logging.ERROR, "WARN": logging.WARNING, "INFO": logging.INFO, "DEBUG": logging.DEBUG}
+
+
+def _log_through_logging(upstream: Any) -> None:
+    """Send the records of DA3's own logger to the `logging` logger ``depth_anything_3``.
+
+    Upstream prints them, INFO and WARN to stdout (where they corrupt ``--json`` output) and INFO on every
+    forward pass; through `logging` the application decides where they go and from which level (the CLI:
+    stderr, WARNING and above unless ``--verbose``).
+    """
+    target = logging.getLogger("depth_anything_3")
+
+    def log(level: str, *args: Any, **kwargs: Any) -> None:  # upstream's signature; print's kwargs are moot
+        number = _UPSTREAM_LEVELS.get(level.split(":")[0].strip(), logging.INFO)
+        if target.isEnabledFor(number):
+            target.log(number, " ".join(str(arg) for arg in args))
+
+    upstream.log = log  # the instance attribute shadows the method that info(), warn() ... call
+
+
 def _preset(path: Path, preset: str | None) -> str:
     """The preset named by ``preset`` and/or the folder's config.json; they must agree."""
     config = path / "config.json" if path.is_dir() else None
-    saved = json.loads(config.read_text()).get("model_name") if config is not None and config.is_file() else None
+    saved = _saved_preset(config) if config is not None and config.is_file() else None
     if preset is not None and saved is not None and preset != saved:
-        raise ValueError(f"preset {preset!r} was named, but {config} says {saved!r}; drop the argument or fix the file")
+        raise ValueError(f"preset {preset!r} was named, but {config} says {saved!r}; drop the preset (--preset) "
+                         "or fix the file")
     if preset is None and saved is None:
-        raise ValueError(f"{path} has no config.json naming the preset: pass build(weights, preset='da3-small') or similar")
+        raise ValueError(f"{path} has no config.json naming its Depth Anything 3 preset: name it with --preset NAME "
+                         f"on the command line or build(weights, preset='da3-small') in Python, or give a folder "
+                         f'holding it as model.safetensors beside a config.json {{"model_name": NAME}}; presets with '
+                         f"global attention: {', '.join(GLOBAL_PRESETS)}")
     return preset or saved
+
+
+def _saved_preset(config: Path) -> str | None:
+    """The ``model_name`` of a checkpoint folder's config.json."""
+    fix = 'restore it (upstream writes {"model_name": "da3-small"} or another preset) or give the weights file with --preset'
+    try:
+        saved = json.loads(config.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise WeightsError(f"{config} is not readable JSON ({exc}); {fix}") from exc
+    if not isinstance(saved, dict):
+        raise WeightsError(f"{config} holds a JSON {type(saved).__name__}, not an object; {fix}")
+    return saved.get("model_name")

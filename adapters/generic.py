@@ -8,13 +8,24 @@ RoPE callable). It works for timm ViTs, MapAnything, StreamVGGT and the like.
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from torch import nn
 
+from primeify.errors import NoBuiltinModelError
 from primeify.spec import AttentionSpec
 
 from .base import Adapter
 
-__all__ = ["GenericAdapter"]
+__all__ = ["GenericAdapter", "NO_BUILTIN_MODEL"]
+
+NO_BUILTIN_MODEL = (
+    "the generic backbone has no built-in architecture, so primeify cannot build it (from --weights, a trained "
+    "teacher or a tiny configuration): build your model in Python and use the Python API, "
+    "primeify.wrap(model, 'generic', config={'targets': [...module paths or re: patterns...]}) and "
+    "primeify.distill.trainer.Distiller to distil it (see examples/distill_your_model.py)"
+)
 
 
 class GenericAdapter(Adapter):
@@ -32,3 +43,9 @@ class GenericAdapter(Adapter):
 
     def check_model(self, model: nn.Module) -> None:
         """Any model: the targets' own checks (`AttentionSpec.check`) say whether they fit."""
+
+    def tiny_model(self, seed: int = 0) -> nn.Module:
+        raise NoBuiltinModelError(NO_BUILTIN_MODEL)
+
+    def build(self, weights: str | Path, **kwargs: Any) -> nn.Module:
+        raise NoBuiltinModelError(NO_BUILTIN_MODEL)

@@ -15,6 +15,8 @@ from .errors import (
     AlreadyWrappedError,
     ArtifactError,
     BackboneMismatchError,
+    CheckpointError,
+    NoBuiltinModelError,
     NonFiniteInputError,
     NotWrappedError,
     PrimeifyError,
@@ -22,6 +24,7 @@ from .errors import (
     TeacherError,
     UninitializedWeightsError,
     UnsupportedModuleError,
+    WeightsError,
 )
 from .export import load, save
 from .policy import POLICY_NAMES
@@ -68,6 +71,9 @@ __all__ = [
     "UninitializedWeightsError",
     "ArtifactError",
     "TeacherError",
+    "WeightsError",
+    "CheckpointError",
+    "NoBuiltinModelError",
 ]
 
 

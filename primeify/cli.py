@@ -1,11 +1,15 @@
-"""The ``primeify`` command line. Exit codes: 0 success, 1 runtime failure, 2 bad usage."""
+"""The ``primeify`` command line. Exit codes: 0 success, 1 runtime failure, 2 bad usage, 130 interrupted (Ctrl-C)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import shlex
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
 
@@ -69,6 +73,18 @@ def _bench_layer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _adapter(args: argparse.Namespace) -> Any:
+    """The backbone's adapter; with ``--preset``, a DA3 adapter that builds checkpoints of that preset."""
+    from .adapters import get_adapter
+    from .adapters.da3 import DA3Adapter
+
+    if args.preset is None:
+        return get_adapter(args.backbone)
+    if args.backbone != "da3":
+        raise UsageError(f"--preset names a Depth Anything 3 preset; --backbone {args.backbone} takes none")
+    return DA3Adapter(preset=args.preset)
+
+
 def _convert(args: argparse.Namespace) -> int:
     from .convert import convert, format_summary
 
@@ -81,12 +97,11 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from .adapters import get_adapter
     from .summary import format_inspection, inspect
 
     from .teachers.source import resolve_teacher
 
-    model, teacher = resolve_teacher(get_adapter(args.backbone), args.weights)
+    model, teacher = resolve_teacher(_adapter(args), args.weights)
     info = inspect(model, args.backbone)
     info["model"] = teacher["description"]
     print(json.dumps(info, indent=2) if args.json else f"model: {info['model']}\n" + format_inspection(info))
@@ -95,7 +110,6 @@ def _inspect(args: argparse.Namespace) -> int:
 
 def _calibrate(args: argparse.Namespace) -> int:
     from . import wrap
-    from .adapters import get_adapter
     from .calibrate import choose, explore, format_tradeoff, parse_targets
     from .export import set_thresholds
 
@@ -103,7 +117,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         targets = parse_targets(args.target)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    adapter = get_adapter(args.backbone)
+    adapter = _adapter(args)
     model, teacher = _teacher(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
     samples = [s["images"] for s in _samples(args, adapter, teacher)]
@@ -216,10 +230,9 @@ def _eval_teacher(args: argparse.Namespace, adapter: object) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from . import wrap
-    from .adapters import get_adapter
     from .evaluate.runner import evaluate, format_evaluation
 
-    adapter = get_adapter(args.backbone)
+    adapter = _adapter(args)
     if args.artifact is None:
         args.views = args.views or [4, 8, 16]
         return _eval_teacher(args, adapter)
@@ -263,7 +276,6 @@ def _bench_model(args: argparse.Namespace) -> int:
     import torch
 
     from . import prime_layers, set_policy, wrap
-    from .adapters import get_adapter
     from .bench import bench_model, format_model_bench
     from .bench.model import calibrated_min_tokens
 
@@ -271,7 +283,7 @@ def _bench_model(args: argparse.Namespace) -> int:
         raise UsageError("bench needs --backbone NAME (or `bench layer` for a single layer)")
     if (args.artifact is None) == (args.fractions is None):
         raise UsageError("give exactly one of --artifact DIR (trained routers) or --fractions m,s,e (forced routing mix)")
-    adapter = get_adapter(args.backbone)
+    adapter = _adapter(args)
     model, teacher = _teacher(adapter, args.weights, args.artifact)
     model = model.to(args.device)
     for name in args.without:  # e.g. MapAnything-style VGGT: point_head,track_head skipped (world points from depth)
@@ -324,6 +336,14 @@ def _bench_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def _preset_argument(parser: argparse.ArgumentParser) -> None:
+    """--preset, for a DA3 --weights file that does not name its preset (no config.json beside it)."""
+    from .adapters.da3 import GLOBAL_PRESETS
+
+    parser.add_argument("--preset", choices=GLOBAL_PRESETS, metavar="NAME",
+                        help=f"Depth Anything 3 preset of a --weights file without config.json: {', '.join(GLOBAL_PRESETS)}")
+
+
 def _run_arguments(parser: argparse.ArgumentParser, result: str, printed: str, overrides: str) -> None:
     """--out, --resume | --overwrite, --json and key=value overrides of a long run (convert, teacher train)."""
     parser.add_argument("--out", required=True, help=f"output folder for checkpoints, log and {result}")
@@ -334,8 +354,18 @@ def _run_arguments(parser: argparse.ArgumentParser, result: str, printed: str, o
     parser.add_argument("overrides", nargs="*", metavar="key=value", help=overrides)
 
 
+class _Parser(argparse.ArgumentParser):
+    """Every command and subcommand takes --verbose (subparsers are made of the parser's own class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # SUPPRESS: a subcommand's default must not undo `primeify --verbose COMMAND`
+        self.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                          help="show the libraries' INFO log lines too (on stderr; by default WARNING and above)")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="primeify", description="Routed mixture-of-heads global attention (VGGT-Prime).")
+    parser = _Parser(prog="primeify", description="Routed mixture-of-heads global attention (VGGT-Prime).")
     parser.add_argument("--version", action="version", version=f"primeify {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     commands.required = True
@@ -358,6 +388,7 @@ def _build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--backbone", required=True, choices=backbones)
     inspect.add_argument("--weights", help="local checkpoint or teacher folder (default: the shipped trained teacher, "
                          "else the tiny configuration)")
+    _preset_argument(inspect)
     inspect.add_argument("--json", action="store_true")
     inspect.set_defaults(func=_inspect)
 
@@ -365,6 +396,7 @@ def _build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--backbone", required=True, choices=backbones)
     evaluate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came "
                           "from; without --artifact, the shipped trained teacher)")
+    _preset_argument(evaluate)
     evaluate.add_argument("--artifact", help="artifact folder from `primeify convert`; without it, the trained teacher "
                           "itself is measured on its held-out scenes against trivial baselines")
     evaluate.add_argument("--data", help="image folders (ground truth from cameras.json / depth/*.npy when present); "
@@ -391,6 +423,7 @@ def _build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--backbone", required=True, choices=backbones)
     calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
     calibrate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came from)")
+    _preset_argument(calibrate)
     calibrate.add_argument("--target", action="append", required=True, metavar="KEY=VALUE",
                            help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
                            "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")
@@ -433,6 +466,7 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--backbone", choices=backbones)
     bench.add_argument("--weights", help="local checkpoint or teacher folder (default: the artifact's teacher, else "
                        "the shipped trained teacher, else the tiny configuration)")
+    _preset_argument(bench)
     bench.add_argument("--artifact", help="trained artifact from `primeify convert` (routed policy)")
     bench.add_argument("--fractions", type=lambda t: _floats(t, 3), help="force the routing mix mean,surrogate,exact")
     bench.add_argument("--frames", type=_ints, default=[2, 4, 8], help="comma-separated frame counts")
@@ -477,14 +511,63 @@ def _version() -> str:
     return __version__
 
 
+def _configure_logging(verbose: bool) -> None:
+    """Log records go to stderr, never to stdout where --json output goes: WARNING and above, INFO with --verbose.
+
+    The libraries' records and Depth Anything 3's (its adapter routes upstream's print-based logger into `logging`).
+    """
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO if verbose else logging.WARNING,
+                        format="%(name)s: %(levelname)s: %(message)s")
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """What can be refused before any work: a backbone the CLI cannot build, --plot without matplotlib."""
+    if getattr(args, "backbone", None) == "generic":
+        from .adapters.generic import NO_BUILTIN_MODEL
+
+        raise UsageError(f"--backbone generic: {NO_BUILTIN_MODEL}")
+    if getattr(args, "plot", None):
+        from .plots import pyplot
+
+        try:
+            pyplot()
+        except ImportError as exc:
+            raise UsageError(str(exc)) from None
+
+
+def _interrupted(args: argparse.Namespace, argv: Sequence[str]) -> str:
+    """One line for Ctrl-C: where the run stopped and, for the long runs, the command that continues it."""
+    from .progress import open_bars
+
+    bars = open_bars()
+    for bar in bars:  # a terminal's bar ends its line; the plain lines say no more than the message below
+        bar.close(summary=False)
+    where = f"interrupted at {bars[-1].desc} step {bars[-1].n}/{bars[-1].total}" if bars else "interrupted"
+    if args.func not in (_convert, _teacher_train):
+        return where
+    from .distill.checkpoint import latest_checkpoint
+
+    checkpoint = latest_checkpoint(Path(args.out) / "train")
+    if checkpoint is None:  # nothing to lose: the same command starts the run again (see primeify.runs)
+        return f"{where}, before the first checkpoint; `{shlex.join(['primeify', *argv])}` starts the run again"
+    words = ["primeify", *(word for word in argv if word not in ("--resume", "--overwrite")), "--resume"]
+    return f"{where}; `{shlex.join(words)}` continues the run from {checkpoint.name}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = _build_parser()
     args = parser.parse_args(argv)
+    _configure_logging(getattr(args, "verbose", False))
     from .errors import BackboneMismatchError, PrimeifyError
     from .recipe import RecipeError
 
     try:
+        _check_inputs(args)
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"primeify: {_interrupted(args, argv)}", file=sys.stderr)
+        return 130
     except UsageError as exc:
         parser.exit(2, f"primeify: error: {exc}\n")
     except (RecipeError, BackboneMismatchError, FileExistsError, FileNotFoundError, ValueError, TypeError) as exc:

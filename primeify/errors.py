@@ -13,6 +13,9 @@ __all__ = [
     "UninitializedWeightsError",
     "ArtifactError",
     "TeacherError",
+    "WeightsError",
+    "CheckpointError",
+    "NoBuiltinModelError",
 ]
 
 
@@ -57,3 +60,15 @@ class ArtifactError(PrimeifyError, ValueError):
 
 class TeacherError(PrimeifyError, ValueError):
     """A trained teacher's card or weights file is missing, damaged, or does not match the other."""
+
+
+class WeightsError(PrimeifyError, ValueError):
+    """A ``--weights`` file cannot be read: truncated, damaged, or not a checkpoint at all."""
+
+
+class CheckpointError(PrimeifyError, ValueError):
+    """A training checkpoint is incomplete or damaged."""
+
+
+class NoBuiltinModelError(PrimeifyError, ValueError):
+    """The backbone has no architecture primeify can build (``generic``): the model must come from the caller."""

@@ -25,6 +25,7 @@ from torch import nn
 from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
+from .files import default_mode
 from .policy import RoutedPolicy
 
 __all__ = ["save", "load", "read_artifact", "set_thresholds", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION"]
@@ -93,10 +94,13 @@ def _base_parameters(layers: dict[str, PrimeAttention]) -> dict[str, nn.Paramete
 
 
 def _atomic_write(target: Path, write: Any) -> None:
+    for stale in target.parent.glob(f".{target.name}.*"):  # left behind by a write that was killed
+        stale.unlink(missing_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, default_mode())  # not mkstemp's (nor safetensors') 0o600: as readable as the rest of the folder
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):

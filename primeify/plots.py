@@ -1,29 +1,31 @@
-"""PNG figures for `bench` and `eval`, when matplotlib is installed (an optional extra, never required)."""
+"""PNG figures for `bench` and `eval`, when matplotlib is installed (the optional extra ``plots``)."""
 
 from __future__ import annotations
 
-import sys
+from typing import Any
 
-__all__ = ["plot_routing", "plot_latency"]
+__all__ = ["pyplot", "plot_routing", "plot_latency"]
 
 
-def _pyplot():
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the file-only Agg backend; an ImportError naming the install command without it.
+
+    The CLI calls this before any work, so that ``--plot`` without matplotlib fails at once, not after the run.
+    """
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-    except ImportError:
-        print("primeify: plots need matplotlib (pip install matplotlib); no plot written", file=sys.stderr)
-        return None
+    except ImportError as exc:
+        raise ImportError(f"--plot needs matplotlib, which cannot be imported ({exc}); install it with "
+                          "pip install 'primeify[plots]' (or pip install matplotlib), or drop --plot") from exc
     return plt
 
 
 def plot_routing(report: dict, path: str) -> None:
     """The paper's layer-wise routing figure: the share of heads per mode, layer by layer."""
-    plt = _pyplot()
-    if plt is None:
-        return
+    plt = pyplot()
     layers = report["routing"]["layers"]
     totals = [max(1, sum(c.values())) for c in layers.values()]
     fig, ax = plt.subplots(figsize=(max(6, len(layers) * 0.35), 4))
@@ -41,9 +43,7 @@ def plot_routing(report: dict, path: str) -> None:
 
 
 def plot_latency(rows: list, path: str, title: str) -> None:
-    plt = _pyplot()
-    if plt is None:
-        return
+    plt = pyplot()
     good = [r for r in rows if r.error is None]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot([r.frames for r in good], [r.original_s for r in good], "o-", label="original")

@@ -95,12 +95,13 @@ def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job ignores SIGINT, and so would its children
 
 
-def interrupt(command, out, checkpoint):
-    """``primeify COMMAND`` in a subprocess, sent SIGINT once ``checkpoint`` of its run exists: (exit code, stderr)."""
+def interrupt(command, out, checkpoint, file="trainer_state.json"):
+    """``primeify COMMAND`` in a subprocess, sent SIGINT once ``file`` of its run's ``checkpoint`` (a folder of
+    train/, or "" for train/ itself) exists: (exit code, stderr)."""
     proc = subprocess.Popen([sys.executable, "-m", "primeify", *command], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     deadline = time.time() + 300
-    while not (out / "train" / checkpoint / "trainer_state.json").exists():
+    while not (out / "train" / checkpoint / file).exists():
         assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
@@ -122,10 +123,21 @@ def assert_one_line_with_the_resume_command(code, err, out, command, where):
 
 def test_sigint_during_convert_prints_where_it_stopped_and_how_to_resume(tmp_path):
     out = tmp_path / "run"
-    command = ["convert", "--backbone", "vggt", "--out", str(out), "data.views=2", "data.num_scenes=8",
+    command = ["convert", "--backbone", "vggt-omega", "--out", str(out), "data.views=2", "data.num_scenes=8",
                "data.val_samples=2", "distill.checkpoint_every=2", "distill.stage1.epochs=100"]
     code, err = interrupt(command, out, "checkpoint-4")
     assert_one_line_with_the_resume_command(code, err, out, command, "stage1")
+
+
+def test_sigint_before_the_first_checkpoint_says_the_same_command_starts_the_run_again(tmp_path):
+    out = tmp_path / "run"
+    command = ["convert", "--backbone", "vggt-omega", "--out", str(out), "data.views=2", "data.num_scenes=8",
+               "data.val_samples=2", "distill.log_every=1", "distill.checkpoint_every=100000", "distill.stage1.epochs=100"]
+    code, err = interrupt(command, out, "", file="log.jsonl")  # logged its first step
+    assert code == 130 and "Traceback" not in err, err[-3000:]
+    line = err.strip().splitlines()[-1]
+    assert re.fullmatch(rf"primeify: interrupted at stage1 step \d+/400, before the first checkpoint; "
+                        rf"`{re.escape(shlex.join(['primeify', *command]))}` starts the run again", line), line
 
 
 def test_sigint_during_teacher_train_prints_where_it_stopped_and_how_to_resume(tmp_path):

@@ -1,4 +1,5 @@
 import json
+import os
 
 import pytest
 import torch
@@ -80,3 +81,14 @@ def test_missing_corrupt_and_mismatched_artifacts(tmp_path):
     (tmp_path / CONFIG_NAME).write_text(json.dumps(meta))
     with pytest.raises(ArtifactError, match="targets do not match"):
         primeify.load(primeify.wrap(fresh(), "generic", config=CONFIG), tmp_path)
+
+
+def test_artifact_files_follow_the_umask_like_the_rest_of_the_folder(tmp_path):
+    old = os.umask(0o027)
+    try:
+        primeify.save(trained(), tmp_path / "art")
+        (tmp_path / "art" / "summary.json").write_text("{}")  # as convert writes it beside the artifact
+    finally:
+        os.umask(old)
+    modes = {f.name: oct(f.stat().st_mode & 0o777) for f in (tmp_path / "art").iterdir()}
+    assert modes == {CONFIG_NAME: "0o640", WEIGHTS_NAME: "0o640", "summary.json": "0o640"}

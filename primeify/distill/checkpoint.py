@@ -5,12 +5,14 @@ tensors and hyperparameters (``optimizer.safetensors`` + ``optimizer.json``), th
 and trainer's state (``trainer_state.json``) and each process's RNG state
 (``rng-<rank>.safetensors``). A checkpoint is written into a temporary folder and renamed into
 place, so a crash leaves either the whole checkpoint or none; older ones are removed only after
-the new one is complete.
+the new one is complete. A checkpoint damaged later (a truncated copy, a full disk) is skipped by
+`latest_checkpoint` with a warning naming it, so that ``--resume`` continues from the previous one.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -18,13 +20,19 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
+from ..errors import CheckpointError
+from ..files import default_mode
+
 __all__ = ["save_checkpoint", "checkpoint_all_processes", "load_checkpoint", "list_checkpoints", "latest_checkpoint",
-           "rng_state", "set_rng_state", "append_jsonl", "truncate_jsonl"]
+           "checkpoint_problem", "rng_state", "set_rng_state", "append_jsonl", "truncate_jsonl"]
 
 _PATTERN = re.compile(r"checkpoint-(\d+)$")
+_FILES = ("weights.safetensors", "optimizer.safetensors", "optimizer.json", "trainer_state.json")
+_log = logging.getLogger(__name__)
 
 
 def list_checkpoints(folder: str | Path) -> list[Path]:
@@ -38,8 +46,39 @@ def list_checkpoints(folder: str | Path) -> list[Path]:
 
 
 def latest_checkpoint(folder: str | Path) -> Path | None:
-    found = list_checkpoints(folder)
-    return found[-1] if found else None
+    """The newest checkpoint in ``folder`` whose files are all readable. Newer damaged ones are skipped
+    with a warning that names them, so that a resumed run continues from the previous complete one."""
+    damaged = []
+    for path in reversed(list_checkpoints(folder)):
+        problem = checkpoint_problem(path)
+        if problem is None:
+            break
+        damaged.append(f"{path} ({problem})")
+    else:
+        path = None
+    if damaged:
+        _log.warning("skipping damaged checkpoint(s) %s; %s", "; ".join(damaged),
+                     f"resuming from {path.name}" if path else "no complete checkpoint is left")
+    return path
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """What is wrong with the checkpoint folder ``path`` (a missing, truncated or unparsable file), or None.
+
+    Reads only the JSON files and the safetensors headers, which cover the files' exact lengths.
+    """
+    path = Path(path)
+    for name in (*_FILES, *sorted(p.name for p in path.glob("rng-*.safetensors"))):
+        file = path / name
+        try:
+            if name.endswith(".json"):
+                json.loads(file.read_text())
+            else:
+                with safe_open(file, "pt"):
+                    pass
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, SafetensorError) as exc:
+            return f"{name}: {exc}"
+    return None
 
 
 def rng_state() -> dict[str, Tensor]:
@@ -84,7 +123,8 @@ def save_checkpoint(folder: str | Path, step: int, *, weights: dict[str, Tensor]
     folder = Path(folder)
     final = folder / f"checkpoint-{step}"
     tmp = folder / f".checkpoint-{step}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
+    for stale in folder.glob(".checkpoint-*.tmp"):  # left behind by a write that was killed
+        shutil.rmtree(stale, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, tmp / "weights.safetensors")
     opt_tensors, opt_meta = _optimizer_to_files(optimizer)
@@ -93,7 +133,9 @@ def save_checkpoint(folder: str | Path, step: int, *, weights: dict[str, Tensor]
     for rank, state in rng.items():
         save_file({k: v.contiguous() for k, v in state.items()}, tmp / f"rng-{rank}.safetensors")
     (tmp / "trainer_state.json").write_text(json.dumps(trainer_state, indent=2))
-    for f in tmp.iterdir():  # on disk before the rename makes the checkpoint visible
+    mode = default_mode()
+    for f in tmp.iterdir():  # on disk before the rename makes the checkpoint visible; not safetensors' 0o600
+        os.chmod(f, mode)
         with open(f, "rb") as handle:
             os.fsync(handle.fileno())
     if final.exists():
@@ -128,8 +170,9 @@ def load_checkpoint(path: str | Path, rank: int = 0) -> dict[str, Any]:
             "trainer_state": json.loads((path / "trainer_state.json").read_text()),
             "rng": load_file(rng_file) if rng_file.is_file() else None,
         }
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"checkpoint {path} is incomplete or corrupt ({exc}); resume from an older one or start over") from exc
+    except (OSError, ValueError, KeyError, SafetensorError) as exc:
+        raise CheckpointError(f"checkpoint {path} is incomplete or corrupt ({type(exc).__name__}: {exc}); resume from "
+                              "an older one (delete this one) or start over") from exc
 
 
 def append_jsonl(path: str | Path, record: dict[str, Any]) -> None:

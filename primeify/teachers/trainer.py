@@ -83,7 +83,7 @@ class TeacherTrainer:
 
     def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
         """Train to ``train.steps`` (from the latest checkpoint when ``resume``); returns a summary."""
-        from tqdm.auto import tqdm
+        from ..progress import Progress
 
         acc, t = self.accelerator, self.cfg["train"]
         params = list(self.raw_model.parameters())
@@ -108,8 +108,7 @@ class TeacherTrainer:
         model.train()
         began = time.perf_counter() - seconds
         rank = acc.process_index
-        bar = tqdm(total=t["steps"], initial=start, desc=f"teacher {self.cfg['name']}", disable=not acc.is_main_process,
-                   dynamic_ncols=True)
+        bar = Progress(t["steps"], start, f"teacher {self.cfg['name']}", disable=not acc.is_main_process)
         for step in range(start, t["steps"]):
             batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local))
             batch = {k: v.to(acc.device) for k, v in batch.items()}

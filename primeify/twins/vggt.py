@@ -16,7 +16,11 @@ outputs ``pose_enc`` (B,S,9), ``pose_enc_list``, ``depth`` (B,S,H,W,1), ``depth_
 
 Simplified: dense heads are per-patch linear decoders (not DPT), the camera head's pose branch is one
 Linear, there is no track head, and the twin adds ``depth``/``num_heads``/``patch_embed``/
-``camera_heads``/``camera_trunk_depth``/``intermediate_layer_idx`` constructor arguments that upstream ``VGGT`` hard-codes.
+``camera_heads``/``camera_trunk_depth``/``camera_fl_act``/``intermediate_layer_idx`` constructor arguments
+that upstream ``VGGT`` hard-codes (``camera_fl_act`` is upstream ``CameraHead``'s ``fl_act``: "relu" there;
+the trained teacher takes "exp", as a field of view stuck below zero under a ReLU never recovers).
+``patch_embed="conv_stem"`` is `primeify.twins.stem.ConvStem` (the teachers' stand-in for a pretrained
+encoder), and ``Aggregator.checkpointing = False`` skips the activation recomputation in training.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
+
+from .stem import ConvStem
 
 _RESNET_MEAN = (0.485, 0.456, 0.406)
 _RESNET_STD = (0.229, 0.224, 0.225)
@@ -205,6 +211,7 @@ class DinoVisionTransformer(nn.Module):
                                           norm_eps=1e-6) for _ in range(depth))
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))
+        self.checkpointing = True
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         h, w = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
@@ -219,7 +226,7 @@ class DinoVisionTransformer(nn.Module):
         tokens = torch.cat([(self.cls_token + self.pos_embed[:, :1]).expand(n, -1, -1),
                             self.register_tokens.expand(n, -1, -1), tokens], dim=1)
         for blk in self.blocks:
-            tokens = checkpoint(blk, tokens, use_reentrant=False) if self.training else blk(tokens)
+            tokens = checkpoint(blk, tokens, use_reentrant=False) if self.training and self.checkpointing else blk(tokens)
         return {"x_norm_patchtokens": self.norm(tokens)[:, 1 + self.register_tokens.shape[1]:]}
 
 
@@ -240,8 +247,10 @@ class Aggregator(nn.Module):
                  aa_block_size: int = 1, qk_norm: bool = True, rope_freq: int = 100,
                  init_values: float = 0.01) -> None:
         super().__init__()
-        if "conv" in patch_embed:
-            self.patch_embed: nn.Module = PatchEmbed(img_size, patch_size, 3, embed_dim)
+        if patch_embed == "conv_stem":  # the trained teachers' encoder (`primeify.twins.stem`)
+            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim)
+        elif "conv" in patch_embed:
+            self.patch_embed = PatchEmbed(img_size, patch_size, 3, embed_dim)
         elif patch_embed in _DINO_DIMS:
             dim, enc_depth, enc_heads = _DINO_DIMS[patch_embed]
             if dim != embed_dim:
@@ -269,6 +278,7 @@ class Aggregator(nn.Module):
         self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
         self.use_reentrant = False
+        self.checkpointing = True  # upstream always recomputes in training; small models need not
 
     def forward(self, images: Tensor) -> tuple[list[Tensor], int]:
         """images (B, S, 3, H, W) in [0, 1] -> (list of depth tensors (B, S, P, 2C), patch_start_idx)."""
@@ -301,7 +311,7 @@ class Aggregator(nn.Module):
                 inter[kind] = []
                 for _ in range(self.aa_block_size):
                     blk = blocks[idx[kind]]
-                    if self.training:
+                    if self.training and self.checkpointing:
                         tokens = checkpoint(blk, tokens, p, use_reentrant=self.use_reentrant)
                     else:
                         tokens = blk(tokens, pos=p)
@@ -316,9 +326,11 @@ class CameraHead(nn.Module):
     """Iterative pose refinement on the camera tokens of the last layer; trunk of ``Block``/``Attention``."""
 
     def __init__(self, dim_in: int = 2048, trunk_depth: int = 4, num_heads: int = 16, mlp_ratio: int = 4,
-                 init_values: float = 0.01) -> None:
+                 init_values: float = 0.01, fl_act: str = "relu") -> None:
         super().__init__()
-        self.target_dim = 9
+        if fl_act not in ("relu", "exp"):
+            raise ValueError(f"fl_act {fl_act!r}: the twin has 'relu' (upstream's default) and 'exp'")
+        self.target_dim, self.fl_act = 9, fl_act
         self.trunk = nn.Sequential(*[Block(dim_in, num_heads, mlp_ratio, init_values=init_values)
                                      for _ in range(trunk_depth)])
         self.token_norm, self.trunk_norm = nn.LayerNorm(dim_in), nn.LayerNorm(dim_in)
@@ -339,7 +351,8 @@ class CameraHead(nn.Module):
             x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             delta = self.pose_branch(self.trunk_norm(self.trunk(x)))
             pred = delta if pred is None else pred + delta
-            preds.append(torch.cat([pred[..., :7], F.relu(pred[..., 7:])], dim=-1))
+            fov = F.relu(pred[..., 7:]) if self.fl_act == "relu" else torch.exp(pred[..., 7:])
+            preds.append(torch.cat([pred[..., :7], fov], dim=-1))
         return preds
 
 
@@ -375,7 +388,7 @@ class VGGT(nn.Module):
                  enable_camera: bool = True, enable_point: bool = True, enable_depth: bool = True,
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
                  patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
-                 intermediate_layer_idx: Sequence[int] | None = None) -> None:
+                 camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None) -> None:
         super().__init__()
         if enable_track:
             raise NotImplementedError("the VGGT twin has no track head; pass enable_track=False")
@@ -383,8 +396,8 @@ class VGGT(nn.Module):
         layers = intermediate_layer_idx or ((4, 11, 17, 23) if depth == 24 else
                                             [max(0, int(depth * f) - 1) for f in (0.25, 0.5, 0.75, 1.0)])
         dim2 = 2 * embed_dim
-        self.camera_head = (CameraHead(dim2, trunk_depth=camera_trunk_depth, num_heads=camera_heads)
-                            if enable_camera else None)
+        self.camera_head = (CameraHead(dim2, trunk_depth=camera_trunk_depth, num_heads=camera_heads,
+                                       fl_act=camera_fl_act) if enable_camera else None)
         self.point_head = DPTHead(dim2, patch_size, 4, "inv_log", layers) if enable_point else None
         self.depth_head = DPTHead(dim2, patch_size, 2, "exp", layers) if enable_depth else None
         self.track_head = None

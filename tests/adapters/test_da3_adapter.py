@@ -2,6 +2,7 @@
 
 import copy
 import json
+import subprocess
 import sys
 
 import pytest
@@ -21,6 +22,7 @@ import primeify.twins.pi3 as pi3_twin  # noqa: E402
 from primeify import BackboneMismatchError  # noqa: E402
 from primeify.adapters import detect_adapter, get_adapter  # noqa: E402
 from primeify.adapters.da3 import GLOBAL_PRESETS, LOCAL_ONLY_PRESETS  # noqa: E402
+from primeify.cli import main  # noqa: E402
 from primeify.twins import vggt as vggt_twin  # noqa: E402
 from primeify.twins import vggt_omega as omega_twin  # noqa: E402
 
@@ -206,3 +208,44 @@ def test_tokens_per_frame_and_preprocess():
     assert ADAPTER.tokens_per_frame(28, 42) == 1 + 2 * 3
     out = ADAPTER.preprocess(torch.rand(2, 3, 1080, 1920))
     assert out.shape == (2, 3, 280, 504) and 0 <= float(out.min()) and float(out.max()) <= 1
+
+
+BENCH = ["--fractions", "0.5,0.25,0.25", "--frames", "1", "--repeats", "1", "--warmup", "0", "--height", "28",
+         "--width", "28", "--no-flops", "--min-tokens", "0", "--json"]
+
+
+def test_json_output_of_inspect_eval_and_bench_parses(net, tmp_path, capsys):
+    result = subprocess.run([sys.executable, "-m", "primeify", "inspect", "--backbone", "da3", "--json"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads(result.stdout)["targets"] == 4
+    assert "INFO" not in result.stderr and "Warning" not in result.stderr  # upstream's log lines: --verbose only
+    primeify.wrap(net, "da3")  # an artifact of the tiny random da3-small, seed 0, as the demo's record names it
+    primeify.save(net, tmp_path / "artifact", summary={"teacher": {"kind": "random", "tiny_seed": 0}})
+    capsys.readouterr()
+    assert main(["eval", "--backbone", "da3", "--artifact", str(tmp_path / "artifact"), "--samples", "1",
+                 "--views", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["backbone"] == "da3"
+    assert main(["bench", "--backbone", "da3", *BENCH]) == 0
+    assert len(json.loads(capsys.readouterr().out)["rows"]) == 1
+
+
+def test_a_checkpoint_file_loads_from_the_command_line_with_preset(net, tmp_path, capsys):
+    file = tmp_path / "weights.safetensors"
+    save_model(net, str(file))
+    capsys.readouterr()
+    assert main(["inspect", "--backbone", "da3", "--weights", str(file), "--json"]) == 2
+    assert "--preset NAME" in capsys.readouterr().err
+    assert main(["inspect", "--backbone", "da3", "--weights", str(file), "--preset", "da3-small", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["model"] == f"checkpoint {file}"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["inspect", "--backbone", "da3", "--weights", str(file), "--preset", "da3-tiny"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "invalid choice: 'da3-tiny'" in err and all(p in err for p in GLOBAL_PRESETS)
+    # an artifact distilled from the file names it; its preset comes with the command again
+    primeify.wrap(net, "da3")
+    primeify.save(net, tmp_path / "artifact", summary={"teacher": {"kind": "checkpoint", "weights": str(file)}})
+    bench = ["bench", "--backbone", "da3", "--artifact", str(tmp_path / "artifact"), *BENCH[2:]]
+    assert main(bench) == 2 and "--preset NAME" in capsys.readouterr().err
+    assert main([*bench, "--preset", "da3-small"]) == 0
+    assert json.loads(capsys.readouterr().out)["rows"][0]["frames"] == 1

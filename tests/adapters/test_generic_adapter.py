@@ -86,3 +86,14 @@ def test_generic_passes_the_mask_to_exact_attention_and_refuses_routing_with_one
         primeify.set_policy(model, "routed")
         with pytest.raises(NotImplementedError, match="attention mask"):
             model(x, attn_mask=mask)
+
+
+def test_generic_has_no_built_in_model_and_says_how_to_use_the_python_api():
+    from primeify import NoBuiltinModelError
+    from primeify.adapters import get_adapter
+    from primeify.teachers.source import resolve_teacher
+
+    with pytest.raises(NoBuiltinModelError, match=r"no built-in architecture.*primeify\.wrap\(model, 'generic'"):
+        resolve_teacher(get_adapter("generic"))  # what a command without --weights builds
+    with pytest.raises(NoBuiltinModelError, match=r"examples/distill_your_model\.py"):
+        get_adapter("generic").build("model.pt")
