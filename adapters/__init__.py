@@ -33,12 +33,18 @@ def list_backbones() -> list[str]:
     return list(_ADAPTERS)
 
 
-def get_adapter(name: str) -> Adapter:
-    """The adapter called ``name``; a clear error listing the known ones otherwise."""
-    try:
+def get_adapter(name: str, *, preset: str | None = None) -> Adapter:
+    """The adapter called ``name``; a clear error listing the known ones otherwise.
+
+    ``preset``: for ``da3`` only, the upstream preset its `build` gives a checkpoint file that does not name one.
+    """
+    if name not in _ADAPTERS:
+        raise BackboneMismatchError(f"unknown backbone {name!r}; known: {', '.join(_ADAPTERS)}")
+    if preset is None:
         return _ADAPTERS[name]
-    except KeyError:
-        raise BackboneMismatchError(f"unknown backbone {name!r}; known: {', '.join(_ADAPTERS)}") from None
+    if name != "da3":
+        raise ValueError(f"--preset names a Depth Anything 3 preset; --backbone {name} takes none")
+    return DA3Adapter(preset=preset)
 
 
 def detect_adapter(model: nn.Module) -> Adapter:

@@ -76,20 +76,18 @@ def _bench_layer(args: argparse.Namespace) -> int:
 def _adapter(args: argparse.Namespace) -> Any:
     """The backbone's adapter; with ``--preset``, a DA3 adapter that builds checkpoints of that preset."""
     from .adapters import get_adapter
-    from .adapters.da3 import DA3Adapter
 
-    if args.preset is None:
-        return get_adapter(args.backbone)
-    if args.backbone != "da3":
-        raise UsageError(f"--preset names a Depth Anything 3 preset; --backbone {args.backbone} takes none")
-    return DA3Adapter(preset=args.preset)
+    try:
+        return get_adapter(args.backbone, preset=args.preset)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _convert(args: argparse.Namespace) -> int:
     from .convert import convert, format_summary
 
     summary = convert(args.backbone, args.out, weights=args.weights, data=args.data, recipe=args.recipe,
-                      overrides=args.overrides, resume=args.resume, overwrite=args.overwrite)
+                      overrides=args.overrides, resume=args.resume, overwrite=args.overwrite, preset=args.preset)
     if "thresholds" in summary:  # the main process
         print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
         print(f"artifact written to {args.out}; load it with primeify.wrap(model, artifact={str(args.out)!r})")
@@ -381,6 +379,7 @@ def _build_parser() -> argparse.ArgumentParser:
                          "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
     convert.add_argument("--data", help="folder of images, or of scene folders of images")
     convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without weights and data)")
+    _preset_argument(convert)
     _run_arguments(convert, "the artifact", "the summary", "recipe overrides, e.g. distill.stage1.lr=3e-4")
     convert.set_defaults(func=_convert)
 

@@ -155,15 +155,16 @@ def _teacher(folder: RunFolder, mode: str, adapter: Any, weights: str | Path | N
 
 def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None, data: str | Path | None = None,
             recipe: str | Path | None = None, overrides: Sequence[str] = (), resume: bool = False,
-            overwrite: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
+            overwrite: bool = False, preset: str | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Distil ``backbone`` into a Prime artifact in ``out``; returns the summary (also in summary.json).
 
     Every input is checked before ``out`` changes; see `primeify.runs` for what --resume and --overwrite keep.
+    ``preset``: the Depth Anything 3 preset of a ``weights`` file that does not name its own.
     """
     from primeify.adapters import get_adapter
 
     began = time.perf_counter()
-    adapter = get_adapter(backbone)
+    adapter = get_adapter(backbone, preset=preset)
     folder = RunFolder(out, RUN_FILES, RESULTS, f"primeify convert --backbone {backbone}")
     mode = folder.check(resume, overwrite)  # on every process, before any of them writes
     demo = folder.read_record().get("demo", False) if mode == "resume" else weights is None and data is None

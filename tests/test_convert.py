@@ -82,11 +82,15 @@ def test_bad_inputs_exit_2_and_write_nothing(tmp_path, capsys, argv, message):
 def test_weights_of_another_backbone_are_refused(tmp_path, capsys):
     from safetensors.torch import save_file
 
-    checkpoint = tmp_path / "model.safetensors"
-    save_file({k: v.contiguous() for k, v in get_adapter("pi3").tiny_model().state_dict().items()}, checkpoint)
-    code = main(["convert", "--backbone", "vggt", "--weights", str(checkpoint), "--out", str(tmp_path / "run")])
+    folder = tmp_path / "checkpoint"  # a DA3-layout folder holding Pi3 weights; depth-anything-3 is installed in CI
+    folder.mkdir()
+    save_file({k: v.contiguous() for k, v in get_adapter("pi3").tiny_model().state_dict().items()},
+              folder / "model.safetensors")
+    (folder / "config.json").write_text(json.dumps({"model_name": "da3-small"}))
+    code = main(["convert", "--backbone", "da3", "--weights", str(folder), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
-    assert code in (1, 2) and ("install it with" in err or "missing keys" in err)
+    assert code == 2 and "does not fit this da3 (da3-small) model: missing keys" in err
+    assert "unexpected keys" in err and "camera_decoder.blocks.0.attn.qkv.weight" in err  # what the file holds instead
     assert not (tmp_path / "run").exists()
 
 

@@ -44,8 +44,10 @@ def resolve_teacher(adapter: Any, weights: str | Path | None = None, *, seed: in
         if is_teacher_dir(weights):
             model, card = load_teacher(weights, adapter.name)
             return model, {**_trained(card), "weights": str(weights), "description": describe_teacher(card) + f" from {weights}"}
-        model = adapter.build(weights).eval()
-        return model, {"kind": "checkpoint", "weights": str(weights), "description": f"checkpoint {weights}"}
+        preset = getattr(adapter, "preset", None) or (record or {}).get("preset")  # DA3: a file's preset
+        model = (adapter.build(weights, preset=preset) if preset else adapter.build(weights)).eval()
+        return model, {"kind": "checkpoint", "weights": str(weights), **({"preset": preset} if preset else {}),
+                       "description": f"checkpoint {weights}" + (f" (preset {preset})" if preset else "")}
     if shipped_teacher_dir(adapter.name) is not None:
         return _shipped(adapter)
     return _random(adapter, seed)

@@ -237,7 +237,7 @@ def test_a_checkpoint_file_loads_from_the_command_line_with_preset(net, tmp_path
     assert main(["inspect", "--backbone", "da3", "--weights", str(file), "--json"]) == 2
     assert "--preset NAME" in capsys.readouterr().err
     assert main(["inspect", "--backbone", "da3", "--weights", str(file), "--preset", "da3-small", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["model"] == f"checkpoint {file}"
+    assert json.loads(capsys.readouterr().out)["model"] == f"checkpoint {file} (preset da3-small)"
     with pytest.raises(SystemExit) as exit_info:
         main(["inspect", "--backbone", "da3", "--weights", str(file), "--preset", "da3-tiny"])
     err = capsys.readouterr().err
@@ -248,4 +248,20 @@ def test_a_checkpoint_file_loads_from_the_command_line_with_preset(net, tmp_path
     bench = ["bench", "--backbone", "da3", "--artifact", str(tmp_path / "artifact"), *BENCH[2:]]
     assert main(bench) == 2 and "--preset NAME" in capsys.readouterr().err
     assert main([*bench, "--preset", "da3-small"]) == 0
+    assert json.loads(capsys.readouterr().out)["rows"][0]["frames"] == 1
+
+
+def test_convert_takes_a_checkpoint_file_with_preset_and_the_artifact_remembers_it(net, tmp_path, capsys):
+    file = tmp_path / "weights.safetensors"
+    save_model(net, str(file))
+    out = tmp_path / "run"
+    fast = ["--recipe", "demo", "data.num_scenes=2", "data.val_samples=1", "data.views=2", "data.height=28", "data.width=28",
+            "distill.stage1.epochs=1", "distill.stage2.epochs=1"]
+    assert main(["convert", "--backbone", "da3", "--weights", str(file), "--out", str(out), *fast]) == 2
+    assert "--preset NAME" in capsys.readouterr().err and not out.exists()
+    assert main(["convert", "--backbone", "da3", "--weights", str(file), "--preset", "da3-small", "--out", str(out),
+                 *fast]) == 0
+    assert json.loads((out / "summary.json").read_text())["teacher"]["preset"] == "da3-small"
+    capsys.readouterr()
+    assert main(["bench", "--backbone", "da3", "--artifact", str(out), *BENCH[2:]]) == 0  # no --preset again
     assert json.loads(capsys.readouterr().out)["rows"][0]["frames"] == 1
