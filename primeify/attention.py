@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from .config import PrimeConfig
 from .distill.losses import latent_loss, router_loss
 from .distill.targets import attention_targets
+from .dropout import derive_seed
 from .errors import NonFiniteInputError
 from .policy import (
     EXACT,
@@ -72,6 +73,9 @@ class PrimeAttention(nn.Module):
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
         self.last_saliency: Tensor | None = None  # (B, H) saliencies of the last routed forward
         self.last_losses: dict[str, Tensor] = {}  # layer-local losses of the last "distill" forward
+        # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
+        # function of the sample, not of the batch or the global RNG. None: ordinary dropout.
+        self.dropout_seeds: list[int] | None = None
         self.register_load_state_dict_pre_hook(_accept_original_keys)
         self.train(base.training)  # a wrapped eval-mode model stays in eval mode (no surrogate dropout)
 
@@ -146,7 +150,8 @@ class PrimeAttention(nn.Module):
         sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
         if sur_b.numel():
             qk = (q[sur_b, sur_h], k[sur_b, sur_h]) if self.surrogate.needs_qk else ()
-            y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk)  # (S, N, d)
+            seeds = self._pair_seeds(sur_b, sur_h)
+            y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk, seeds=seeds)  # (S, N, d)
         mean_b, mean_h = (modes == MEAN).nonzero(as_tuple=True)
         if mean_b.numel():
             y[mean_b, :, mean_h] = v.mean(dim=2)[mean_b, mean_h].unsqueeze(1)  # (M, 1, d) broadcast over N
@@ -157,7 +162,9 @@ class PrimeAttention(nn.Module):
         B, H, N, d = v.shape
         heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
         qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
-        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk).view(B, H, N, d)
+        seeds = self._pair_seeds(*_every_pair(B, H))
+        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk,
+                                   seeds=seeds).view(B, H, N, d)
         mean = v.mean(dim=2, keepdim=True)  # (B, H, 1, d)
         w = weights.to(v.dtype)[..., None, None]  # (B, H, 3, 1, 1)
         y = w[:, :, MEAN] * mean + w[:, :, SURROGATE] * surrogate + w[:, :, EXACT] * self._attention(q, k, v)
@@ -171,13 +178,21 @@ class PrimeAttention(nn.Module):
         heads = torch.arange(H, device=v.device).repeat(B)
         # The surrogate learns on the router's current routing, detached: each loss trains one module.
         qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
-        y_hat = self.surrogate(v.reshape(B * H, N, d), r.detach().reshape(B * H, N), heads, *qk).view(B, H, N, d)
+        seeds = self._pair_seeds(*_every_pair(B, H))
+        y_hat = self.surrogate(v.reshape(B * H, N, d), r.detach().reshape(B * H, N), heads, *qk,
+                               seeds=seeds).view(B, H, N, d)
         self.last_losses = {
             "router": router_loss(r, targets.p, policy.peak_weight),
             "latent": latent_loss(y_hat - v, targets.delta(v), policy.cos_weight),
         }
         self._record(torch.full((B, H), EXACT, dtype=torch.long, device=v.device), self._saliency(s, N))
         return targets.out, s
+
+    def _pair_seeds(self, samples: Tensor, heads: Tensor) -> list[int] | None:
+        """Dropout seeds of (sample, head) pairs from the samples' `dropout_seeds`; None when no dropout draws them."""
+        if self.dropout_seeds is None or not self.surrogate.training or self.surrogate.dropout.p == 0:
+            return None
+        return [derive_seed(self.dropout_seeds[b], h) for b, h in zip(samples.tolist(), heads.tolist())]
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _check_routable(self, mask: Tensor | None) -> None:
@@ -211,6 +226,11 @@ class PrimeAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return f"policy={self.policy!r}"
+
+
+def _every_pair(batch: int, heads: int) -> tuple[Tensor, Tensor]:
+    """(sample, head) indices of all pairs in (B, H) order, on the CPU: seeding them needs no device sync."""
+    return torch.arange(batch).repeat_interleave(heads), torch.arange(heads).repeat(batch)
 
 
 def _accept_original_keys(module: PrimeAttention, state_dict: dict, prefix: str, *_: Any) -> None:

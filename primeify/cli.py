@@ -559,11 +559,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _configure_logging(getattr(args, "verbose", False))
     from .errors import BackboneMismatchError, PrimeifyError
+    from .processes import finish
     from .recipe import RecipeError
 
     try:
         _check_inputs(args)
-        return args.func(args)
+        return finish(args.func(args))  # under a launcher every process leaves together
     except KeyboardInterrupt:
         print(f"primeify: {_interrupted(args, argv)}", file=sys.stderr)
         return 130

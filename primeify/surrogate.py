@@ -14,9 +14,13 @@ that matmul is computed once per head instead of once per token.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .dropout import seeded_dropout
 
 __all__ = ["SurrogateAttention"]
 
@@ -86,7 +90,8 @@ class SurrogateAttention(nn.Module):
         """Whether `forward` needs the pairs' queries and keys (the linear-attention ablation)."""
         return self.kind == "linear"
 
-    def forward(self, v: Tensor, r: Tensor, heads: Tensor, q: Tensor | None = None, k: Tensor | None = None) -> Tensor:
+    def forward(self, v: Tensor, r: Tensor, heads: Tensor, q: Tensor | None = None, k: Tensor | None = None, *,
+                seeds: Sequence[int] | None = None) -> Tensor:
         """Surrogate outputs for P (sample, head) pairs.
 
         Args:
@@ -94,6 +99,8 @@ class SurrogateAttention(nn.Module):
             r: (P, N) routing vectors of the pairs.
             heads: (P,) head index of each pair, selecting its parameters.
             q, k: (P, N, d) queries and keys of the pairs; only the linear-attention kind reads them.
+            seeds: one dropout seed per pair: while training, pair i's dropout mask is drawn from ``seeds[i]``
+                alone, whatever else is in the batch; None draws it from the global RNG (``nn.Dropout``).
 
         Returns:
             (P, N, d) surrogate outputs, in v's dtype.
@@ -111,7 +118,11 @@ class SurrogateAttention(nn.Module):
         # The C_h half of the first layer, once per pair: (P, 1, 2h)
         per_head = torch.baddbmm(self.fc1_bias[heads].unsqueeze(1), context, self.fc1_c[heads])
         hidden = torch.baddbmm(per_head, v, self.fc1_v[heads])  # (P, N, 2h)
-        hidden = self.dropout(F.gelu(hidden))
+        hidden = F.gelu(hidden)
+        if self.training and seeds is not None:
+            hidden = seeded_dropout(hidden, self.dropout.p, seeds)
+        else:
+            hidden = self.dropout(hidden)
         gamma_hidden, delta_hidden = hidden.split(self.hidden, dim=-1)  # (P, N, h) each
         bias = self.fc2_bias[heads]  # (P, 2, d)
         gamma = torch.baddbmm(bias[:, 0:1], gamma_hidden, self.fc2_gamma[heads])  # (P, N, d)

@@ -104,6 +104,34 @@ def test_each_sample_is_routed_on_its_own():
         assert_close(batched[b:b + 1], alone[b], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("policy", ["soft", "distill", "routed"])
+def test_seeded_surrogate_dropout_follows_the_sample_not_the_batch(policy):
+    """With a dropout seed per sample, a training batch split in parts drops out as the whole batch:
+    what lets a batch split over processes train as on one."""
+    from primeify.policy import DistillPolicy
+
+    base, prime = make_layer()  # the default surrogate dropout, 0.1
+    x, pos = inputs(3)
+    x[1] = x[1] * 0.01 + x[1, :1]  # all three modes occur under the tertile policy
+    prime.policy = {"soft": SoftPolicy(0.01, 0.2, temperature=1.0), "distill": DistillPolicy(),
+                    "routed": tertile_policy(prime, x, pos)}[policy]
+    prime.train()
+    outputs = []
+    prime.surrogate.register_forward_hook(lambda module, args, out: outputs.append(out.detach()))
+
+    def surrogate_outputs(samples, seeds):
+        outputs.clear()
+        for part in samples:
+            torch.manual_seed(len(outputs))  # a different global RNG state for every call
+            prime.dropout_seeds = seeds[part]
+            prime(x[part], pos=pos[part])
+        return torch.cat(outputs)
+
+    whole = surrogate_outputs([slice(0, 3)], [5, 6, 7])
+    assert_close(surrogate_outputs([slice(0, 1), slice(1, 3)], [5, 6, 7]), whole, atol=1e-6, rtol=1e-6)
+    assert not torch.allclose(surrogate_outputs([slice(0, 3)], [8, 9, 10]), whole, atol=1e-3)  # the seeds draw the masks
+
+
 def test_soft_gradients_reach_router_and_surrogate_only():
     base, prime = make_layer()
     prime.train()

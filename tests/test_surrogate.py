@@ -33,6 +33,19 @@ def test_surrogate_dropout_only_in_training():
     assert not torch.allclose(sur(v, r, h), sur(v, r, h))
 
 
+def test_seeded_dropout_is_a_function_of_each_pairs_seed_alone():
+    sur = randomize_(SurrogateAttention(2, 8, hidden=16, dropout=0.5), seed=3).train()
+    v, r, h = torch.randn(4, 9, 8), torch.softmax(torch.randn(4, 9), -1), torch.tensor([0, 1, 0, 1])
+    seeds = [11, 12, 13, 14]
+    torch.manual_seed(0)
+    whole = sur(v, r, h, seeds=seeds)
+    torch.manual_seed(1)  # another global RNG state, and the batch split in two
+    halves = torch.cat([sur(v[:2], r[:2], h[:2], seeds=seeds[:2]), sur(v[2:], r[2:], h[2:], seeds=seeds[2:])])
+    assert_close(halves, whole)  # the same masks: equal up to batched-matmul rounding
+    assert not torch.allclose(sur(v, r, h, seeds=[21, 22, 23, 24]), whole)  # the masks do come from the seeds
+    assert_close(sur.eval()(v, r, h, seeds=seeds), sur(v, r, h))  # and drop nothing in eval mode
+
+
 def test_inference_path_equals_the_autograd_path():
     sur = randomize_(SurrogateAttention(2, 8, hidden=4, dropout=0.0), seed=4)
     v, r, h = torch.randn(3, 11, 8), torch.softmax(torch.randn(3, 11), -1), torch.tensor([1, 0, 1])

@@ -15,8 +15,10 @@ count alike. With ``train_exact_projections`` the wrapped layers' q/k/v and outp
 are tuned too (off by default: the base model stays untouched).
 
 Mean pooling needs no training; export adds it by thresholds. Data order is a function of
-(seed, stage, epoch), so a run resumed from a checkpoint replays exactly the batches an
-uninterrupted run would have seen, on any number of processes that divides the batch.
+(seed, stage, epoch) and each sample's surrogate dropout of (seed, stage, micro-batch, sample), so
+a run resumed from a checkpoint replays exactly the batches an uninterrupted run would have seen,
+and a batch split over any number of processes that divides it trains as on one process (up to the
+float rounding of the gradient all-reduce).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from ..attention import PrimeAttention
+from ..dropout import derive_seed
 from ..policy import ALL_MODES, BINARY, PAPER_STAGE2
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
@@ -116,6 +119,18 @@ class Distiller:
         batch = order[position * self.batch_size:(position + 1) * self.batch_size]
         rank = self.accelerator.process_index
         return batch[rank * self.local_batch:(rank + 1) * self.local_batch]
+
+    @contextlib.contextmanager
+    def _sample_dropout(self, layers: dict[str, PrimeAttention], stage: str, micro: int, indices: list[int]) -> Any:
+        """Within: each sample's surrogate dropout is drawn from (seed, stage, micro-batch, dataset index, layer),
+        so a batch split over any number of processes drops out as on one, whatever the global RNG holds."""
+        for n, layer in enumerate(layers.values()):
+            layer.dropout_seeds = [derive_seed(self.cfg["seed"], STAGES.index(stage), micro, i, n) for i in indices]
+        try:
+            yield
+        finally:
+            for layer in layers.values():
+                layer.dropout_seeds = None
 
     # -- the two losses ----------------------------------------------------------------------------
     def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, float]]:
@@ -234,7 +249,7 @@ class Distiller:
                 params[name].copy_(value)
 
     def _run_stage(self, stage: str, state: dict[str, Any], done: list[StageSummary]) -> StageSummary:
-        from tqdm.auto import tqdm
+        from ..progress import Progress
 
         acc, cfg = self.accelerator, self.cfg[stage]
         layers = prime_layers(self.raw_model)
@@ -271,14 +286,16 @@ class Distiller:
             layer.router.train(), layer.surrogate.train()
         offset = self._stage_offset(stage)
         began = time.perf_counter() - seconds
-        bar = tqdm(total=total, initial=start, desc=f"{stage}", disable=not acc.is_main_process, dynamic_ncols=True)
+        bar = Progress(total, start, stage, disable=not acc.is_main_process)
         for step in range(start, total):
             terms_sum: dict[str, float] = {}
             for micro in range(cfg["grad_accum"]):
-                batch = self.collate([self.dataset[i] for i in self._indices(stage, step * cfg["grad_accum"] + micro)])
-                images = batch["images"].to(acc.device)
+                index = step * cfg["grad_accum"] + micro  # of the micro-batch in the stage
+                indices = self._indices(stage, index)
+                images = self.collate([self.dataset[i] for i in indices])["images"].to(acc.device)
                 sync = micro == cfg["grad_accum"] - 1
-                with (contextlib.nullcontext() if sync else acc.no_sync(model)), acc.autocast():
+                with (contextlib.nullcontext() if sync else acc.no_sync(model)), acc.autocast(), \
+                        self._sample_dropout(layers, stage, index, indices):
                     loss, terms = loss_fn(model, layers, images)
                     acc.backward(loss / cfg["grad_accum"])
                 for k, v in terms.items():

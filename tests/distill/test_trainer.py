@@ -49,11 +49,10 @@ def test_two_gloo_processes_match_one_on_the_same_global_batch(tmp_path):
     if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
         pytest.fail("torchrun (from torch) is missing")
     torchrun = str(Path(sys.executable).parent / "torchrun")
-    one = run(tmp_path / "one", "--dropout", "0", "--steps", "4")
-    two = run(tmp_path / "two", "--dropout", "0", "--steps", "4",
-              launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
+    one = run(tmp_path / "one", "--steps", "4")  # with the default dropout, drawn per sample
+    two = run(tmp_path / "two", "--steps", "4", launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
     assert (tmp_path / "two" / "processes.txt").read_text() == "2"  # really one run on two processes
-    assert_same_weights(two, one, atol=1e-5)
+    assert_same_weights(two, one, atol=1e-5)  # up to the float rounding of gloo's gradient all-reduce
 
 
 def test_resume_latest_without_checkpoint_is_a_clear_error(tmp_path):

@@ -1,4 +1,4 @@
-"""A tiny distillation run for the trainer tests: ``python train_tiny.py OUT [--resume latest] [--dropout P]``.
+"""A tiny distillation run for the trainer tests: ``python train_tiny.py OUT [--resume latest]``.
 
 Runs under one process or under ``torchrun --nproc_per_node 2`` (gloo), writes the final router
 and surrogate weights to OUT/final.safetensors.
@@ -35,15 +35,14 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("out")
     parser.add_argument("--resume")
-    parser.add_argument("--dropout", type=float, default=0.1)
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--target", default="both")
     parser.add_argument("--step-delay", type=float, default=0.0, help="seconds of sleep per forward (kill tests)")
     args = parser.parse_args()
     torch.manual_seed(0)
     model = TinyAlternating().eval()
-    primeify.wrap(model, "generic", config={"targets": GLOBAL_TARGETS, "router_hidden": 8, "surrogate_hidden": 8,
-                                            "dropout": args.dropout})
+    # the default surrogate dropout (0.1): two processes must still train as one
+    primeify.wrap(model, "generic", config={"targets": GLOBAL_TARGETS, "router_hidden": 8, "surrogate_hidden": 8})
     recipe = validate_recipe({"backbone": "generic", "distill": {
         "checkpoint_every": 2, "keep_checkpoints": 2,
         "stage1": {"epochs": 100, "max_steps": args.steps, "lr": 1e-2},

@@ -1,0 +1,31 @@
+"""Dropout drawn per sample: masks that are a function of a seed, not of the batch or of the global RNG.
+
+Distillation draws each (sample, head) pair's surrogate dropout from a seed derived from (run seed,
+stage, micro-batch, dataset index, layer, head). A batch split over processes then drops out exactly
+as it does on one process, and a resumed run as an uninterrupted one, whatever the global RNG holds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["derive_seed", "seeded_dropout"]
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed from non-negative integers; distinct tuples give unrelated seeds (numpy's SeedSequence)."""
+    return int(np.random.SeedSequence(parts).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def seeded_dropout(x: Tensor, p: float, seeds: Sequence[int]) -> Tensor:
+    """Inverted dropout of ``x`` (P, ...) where row i's mask is drawn from ``seeds[i]`` alone, on x's device."""
+    if p == 0.0:
+        return x
+    draws = [torch.rand(x.shape[1:], generator=torch.Generator(x.device).manual_seed(seed), device=x.device)
+             for seed in seeds]
+    keep = torch.stack(draws) >= p  # (P, ...), each element kept with probability 1 - p
+    return x * keep / (1.0 - p)
