@@ -126,7 +126,7 @@ def test_an_empty_data_folder_is_refused(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["convert", "--backbone", "pi3", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
-    assert "empty" in err and not (tmp_path / "run").exists()
+    assert "holds no images, neither directly nor in its sub-folders" in err and not (tmp_path / "run").exists()
 
 
 def test_held_out_folder_samples_come_from_scenes_never_trained_on(tmp_path):
