@@ -5,8 +5,9 @@ Per layer: q, k, v once (through the backbone's spec) -> router saliencies -> a 
 every exact head, one batched surrogate, one reduction for the mean heads) -> heads merged in
 their original order -> the original output projection.
 
-The original module is kept, untouched, as ``base``: the ``exact`` policy runs its very
-computation, and `primeify.unwrap` puts that same object back.
+The original module is kept, untouched, as ``base``: the ``exact`` policy (and any input shorter
+than ``min_tokens``) calls it, so its output is the original's whatever the spec models, and
+`primeify.unwrap` puts that same object back.
 """
 
 from __future__ import annotations
@@ -100,15 +101,18 @@ class PrimeAttention(nn.Module):
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
-        mask = self.spec.mask(call)
-
         short = N < self.config.min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
-            y = self._attention(q, k, v, mask).transpose(1, 2)  # (B, N, H, d)
-            s = self._saliency(self.router(q, k)[1], N) if getattr(self.policy, "observe", False) else None  # (B, H)
+            s = None
+            if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
+                q, k, _ = self.spec.qkv(self.base, x, call)  # (B, H, N, d)
+                s = self._saliency(self.router(q, k)[1], N)  # (B, H)
             self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
-        elif isinstance(self.policy, DistillPolicy):
+            return self.base(*args, **kwargs)  # the original module itself: exact means exact
+        self.spec.check_routable(call, self.path)
+        q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
+        mask = self.spec.mask(call)
+        if isinstance(self.policy, DistillPolicy):
             self._check_routable(mask)
             out, s = self._distill(q, k, v, self.policy)
             self._check_finite(x, s)

@@ -40,12 +40,15 @@ class AttentionSpec:
         pos_arg: which of them carries RoPE positions (None: no position argument).
         mask_arg: which of them carries an attention mask or bias (None: no mask argument).
         rope_attr: attribute of the module holding the RoPE callable ``rope(t, pos)``.
+        unsupported: (name, default) of arguments the routed path cannot honour (say ``is_causal``); a call
+            that gives one another value is refused on the routed path (the exact path runs the module itself).
     """
 
     arg_names: tuple[str, ...] = ("pos",)
     pos_arg: str | None = "pos"
     mask_arg: str | None = None
     rope_attr: str = "rope"
+    unsupported: tuple[tuple[str, Any], ...] = ()
 
     # -- checks, run before any model is changed -------------------------------------------------
     def check(self, base: nn.Module, path: str = "") -> None:
@@ -70,6 +73,17 @@ class AttentionSpec:
             missing = [a for a in self.arg_names if a not in params]
             if missing:
                 problems.append(f"forward{tuple(['x', *params])} lacks argument(s) {missing}")
+            required = [name for name, default in self.unsupported if default is inspect.Parameter.empty]
+            if required:
+                problems.append(f"forward argument(s) {required} are neither positions nor a mask, and required")
+        known = {*_RECIPE_CHILDREN, self.rope_attr}
+        extra = [f"`{name}` ({type(child).__name__})" for name, child in base.named_children()
+                 if name not in known and not _is_identity(child)]
+        if extra:  # e.g. timm's scale_norm LayerNorm before `proj`: the routed path would skip it
+            problems.append(f"child module(s) {', '.join(extra)} are not part of the recipe (the routed path "
+                            "would skip them; leave this module out of the targets)")
+        if not isinstance(getattr(base, "scale", 1.0), (int, float)):
+            problems.append(f"`scale` is a {type(base.scale).__name__}, not a number")
         if problems:
             raise UnsupportedModuleError(
                 f"{type(base).__name__}{where} is not an attention module of a supported shape: "
@@ -102,6 +116,13 @@ class AttentionSpec:
 
     def mask(self, call: BoundCall) -> Tensor | None:
         return call.get(self.mask_arg) if self.mask_arg else None
+
+    def check_routable(self, call: BoundCall, path: str = "") -> None:
+        """Refuse a call whose arguments the routed path cannot honour (the exact policy runs the module itself)."""
+        given = [f"{name}={call[name]!r}" for name, default in self.unsupported if _differs(call.get(name), default)]
+        if given:
+            raise UnsupportedModuleError(f"{path or 'PrimeAttention'}: routing cannot honour {', '.join(given)}; "
+                                         "use the 'exact' policy for such calls")
 
     # -- the computation -----------------------------------------------------------------------------
     def num_heads(self, base: nn.Module) -> int:
@@ -145,12 +166,31 @@ class AttentionSpec:
 
     @staticmethod
     def infer(base: nn.Module) -> "AttentionSpec":
-        """A spec for an unknown attention class, read off its forward signature."""
+        """A spec for an unknown attention class, read off its forward signature: arguments other than the
+        positions and the mask are `unsupported` (their defaults only)."""
         params = _argument_names(base)
         pos = next((p for p in ("pos", "xpos", "positions", "rope_pos") if p in params), None)
         mask = next((p for p in ("attn_mask", "attn_bias", "mask") if p in params), None)
-        return AttentionSpec(arg_names=params, pos_arg=pos, mask_arg=mask)
+        defaults = {p.name: p.default for p in inspect.signature(base.forward).parameters.values()}
+        unsupported = tuple((p, defaults[p]) for p in params if p not in (pos, mask))
+        return AttentionSpec(arg_names=params, pos_arg=pos, mask_arg=mask, unsupported=unsupported)
 
+
+_RECIPE_CHILDREN = ("qkv", "q_norm", "k_norm", "attn_drop", "proj", "proj_drop")
+
+
+def _differs(value: Any, default: Any) -> bool:
+    """Whether an argument was given a value other than its default (None counts as not given)."""
+    if value is None or value is default:
+        return False
+    try:
+        return bool(value != default)
+    except (RuntimeError, TypeError):  # a tensor, say: given
+        return True
+
+
+def _is_identity(module: nn.Module) -> bool:
+    return isinstance(module, nn.Identity) or (isinstance(module, nn.Dropout) and module.p == 0)
 
 
 def _argument_names(base: nn.Module) -> tuple[str, ...]:

@@ -1,5 +1,7 @@
 """The generic adapter on a timm-style ViT (the structure of timm's ``Attention``, written here)."""
 
+import re
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -7,6 +9,7 @@ from torch import Tensor, nn
 from torch.testing import assert_close
 
 import primeify
+from primeify.errors import UnsupportedModuleError
 
 
 class TimmStyleAttention(nn.Module):
@@ -97,3 +100,63 @@ def test_generic_has_no_built_in_model_and_says_how_to_use_the_python_api():
         resolve_teacher(get_adapter("generic"))  # what a command without --weights builds
     with pytest.raises(NoBuiltinModelError, match=r"examples/distill_your_model\.py"):
         get_adapter("generic").build("model.pt")
+
+
+class TimmLikeAttention(nn.Module):
+    """timm's `Attention` recipe (layers/attention.py): optional qk_norm, scale_norm and gate, is_causal."""
+
+    def __init__(self, dim=32, num_heads=4, scale_norm=False, gated=False):
+        super().__init__()
+        self.num_heads, self.head_dim = num_heads, dim // num_heads
+        self.scale = self.head_dim ** -0.5
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.q_norm, self.k_norm = nn.LayerNorm(self.head_dim), nn.LayerNorm(self.head_dim)
+        self.attn_drop = nn.Dropout(0.0)
+        self.norm = nn.LayerNorm(dim) if scale_norm else nn.Identity()
+        self.gate = nn.Linear(dim, dim) if gated else None
+        self.proj, self.proj_drop = nn.Linear(dim, dim), nn.Dropout(0.0)
+
+    def forward(self, x, attn_mask=None, is_causal=False):
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, H, N, d)
+        q, k = self.q_norm(q), self.k_norm(k)
+        y = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, is_causal=is_causal)
+        y = y.transpose(1, 2).reshape(B, N, C)
+        if self.gate is not None:
+            y = y * torch.sigmoid(self.gate(x))
+        return self.proj_drop(self.proj(self.norm(y)))
+
+
+class TimmLikeModel(nn.Module):
+    def __init__(self, **kwargs):
+        super().__init__()
+        self.blocks = nn.ModuleList(nn.ModuleDict({"attn": TimmLikeAttention(**kwargs)}) for _ in range(2))
+
+    def forward(self, x, is_causal=False):
+        for block in self.blocks:
+            x = x + block["attn"](x, is_causal=is_causal)
+        return x
+
+
+@pytest.mark.parametrize("kwargs,child", [({"scale_norm": True}, "`norm` (LayerNorm)"),
+                                          ({"gated": True}, "`gate` (Linear)")])
+def test_a_child_the_routed_path_would_skip_is_refused_at_wrap_time(kwargs, child):
+    model = TimmLikeModel(**kwargs)
+    with pytest.raises(UnsupportedModuleError, match=re.escape(f"child module(s) {child} are not part of the recipe")):
+        primeify.wrap(model, "generic", config={"targets": [r"re:blocks\.\d+\.attn"]})
+    assert not hasattr(model, "primeify_state") and isinstance(model.blocks[0]["attn"], TimmLikeAttention)
+
+
+def test_exact_runs_the_original_module_even_for_what_the_spec_does_not_model():
+    torch.manual_seed(0)
+    model = TimmLikeModel().eval()
+    x = torch.randn(2, 12, 32)
+    with torch.no_grad():
+        want = model(x, is_causal=True)
+        primeify.wrap(model, "generic", config={"targets": [r"re:blocks\.\d+\.attn"]})
+        primeify.set_policy(model, "exact")
+        torch.testing.assert_close(model(x, is_causal=True), want, atol=0, rtol=0)
+        primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
+        with pytest.raises(UnsupportedModuleError, match="routing cannot honour is_causal=True"):
+            model(x, is_causal=True)
+        assert torch.isfinite(model(x)).all()  # the default is_causal=False routes
