@@ -23,8 +23,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .compare import run_under
 from .evaluate.metrics import depth_metrics, pose_metrics
-from .surgery import min_tokens_set_to, prime_layers, routing_report, set_policy
+from .policy import MODE_NAMES
+from .surgery import apply_thresholds, min_tokens_set_to, policy_set, prime_layers
 
 __all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "thresholds_for", "calibrate_thresholds",
            "explore", "choose", "format_tradeoff"]
@@ -55,11 +57,11 @@ def parse_targets(items: Sequence[str]) -> dict[str, float]:
 @torch.no_grad()
 def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Tensor]) -> Tensor:
     """Sorted saliencies of every (sample, layer, head) of ``batches``, each layer exact, routers observing."""
-    set_policy(model, "exact", observe=True)
     layers = list(prime_layers(model).values())
     device = next(model.parameters()).device
     found = []
-    with min_tokens_set_to(layers, 0):  # saliencies of every sample, however short
+    # Saliencies of every sample, however short.
+    with policy_set(model, "exact", observe=True), min_tokens_set_to(layers, 0):
         for images in batches:
             forward(model, images.to(device))
             found += [layer.last_saliency.flatten().float().cpu() for layer in layers]
@@ -84,34 +86,28 @@ def calibrate_thresholds(model: nn.Module, forward: Callable, batches: Iterable[
     return thresholds_for(s, exact_fraction, mean_fraction, next(iter(prime_layers(model).values())).config.saliency)
 
 
-def _set_thresholds(model: nn.Module, tau: tuple[float, float]) -> None:
-    for layer in prime_layers(model).values():
-        layer.config.tau_low, layer.config.tau_high = tau
-
-
 @torch.no_grad()
 def explore(adapter: Any, model: nn.Module, samples: Sequence[Tensor], mean_fraction: float,
             candidates: Sequence[float] = CANDIDATES) -> list[dict[str, Any]]:
     """One row per candidate exact share: thresholds, the routed mix, fidelity to the teacher, seconds."""
     s = collect_saliencies(model, adapter.forward, (images[None] for images in samples))
     units = next(iter(prime_layers(model).values())).config.saliency
-    set_policy(model, "exact")
     teacher = []
     for images in samples:
         H, W = images.shape[-2:]
-        teacher.append({k: v.float() for k, v in adapter.geometry(adapter.forward(model, images[None]), H, W).items()})
+        outputs = run_under(adapter.forward, model, images[None], "exact").outputs
+        teacher.append({k: v.float() for k, v in adapter.geometry(outputs, H, W).items()})
     rows = []
     for fraction in candidates:
         tau = thresholds_for(s, fraction, mean_fraction, units)
-        _set_thresholds(model, tau)
-        set_policy(model, "routed")
-        counts, aucs, rels, began = {"mean": 0, "surrogate": 0, "exact": 0}, [], [], time.perf_counter()
+        apply_thresholds(model, *tau)
+        counts, aucs, rels, began = dict.fromkeys(MODE_NAMES, 0), [], [], time.perf_counter()
         for images, truth in zip(samples, teacher):
             H, W = images.shape[-2:]
-            pred = adapter.geometry(adapter.forward(model, images[None]), H, W)
-            for row in routing_report(model):
-                for mode in counts:
-                    counts[mode] += row[mode]
+            prime = run_under(adapter.forward, model, images[None], "routed")
+            pred = adapter.geometry(prime.outputs, H, W)
+            for layer in prime.modes.values():
+                counts = {m: counts[m] + layer[m] for m in MODE_NAMES}
             if images.shape[0] > 1:
                 aucs.append(float(pose_metrics(pred["extrinsics"][0].float(), truth["extrinsics"][0])["auc@30"]))
             rels.append(float(depth_metrics(pred["depth"][0].float(), truth["depth"][0], align="frame")["abs_rel"]))

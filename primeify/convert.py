@@ -23,7 +23,9 @@ from . import export
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
 from .runs import RUN_RECORD, RunFolder, changed_keys, refuse_changes
 from .calibrate import calibrate_thresholds, choose, explore
-from .surgery import prime_layers, routing_report, set_policy, wrap
+from .compare import add_counts, output_errors, run_under
+from .policy import MODE_NAMES
+from .surgery import apply_thresholds, prime_layers, set_policy, wrap
 from .teachers.source import resolve_teacher
 
 __all__ = ["convert", "format_summary", "build_datasets", "size_problem", "held_out_split", "held_out_report"]
@@ -104,18 +106,10 @@ def held_out_report(model: nn.Module, forward: Callable, dataset: Dataset, batch
     errors: list[float] = []
     for images in _batches(dataset, batch_size):
         images = images.to(device)
-        set_policy(model, "exact")
-        teacher = forward(model, images)
-        set_policy(model, "routed")
-        student = forward(model, images)
-        for row in routing_report(model):
-            t = totals.setdefault(row["layer"], {"mean": 0, "surrogate": 0, "exact": 0})
-            for mode in t:
-                t[mode] += row[mode]
-        for key, value in teacher.items():
-            if value.is_floating_point() and key in student and not torch.equal(value, student[key]):
-                errors.append(float((student[key] - value).norm() / value.norm().clamp_min(1e-12)))
-    heads = {mode: sum(t[mode] for t in totals.values()) for mode in ("mean", "surrogate", "exact")}
+        teacher, prime = run_under(forward, model, images, "exact"), run_under(forward, model, images, "routed")
+        add_counts(totals, prime.modes)
+        errors += output_errors(prime.outputs, teacher.outputs).values()
+    heads = {mode: sum(t[mode] for t in totals.values()) for mode in MODE_NAMES}
     n = max(1, sum(heads.values()))
     return {"layers": totals, "mix": {mode: count / n for mode, count in heads.items()},
             "relative_output_error": sum(errors) / len(errors) if errors else 0.0}
@@ -221,8 +215,7 @@ def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset,
         if stage == "stage2" and export_cfg["thresholds"] == "calibrate":
             tau = calibrate_thresholds(model, adapter.forward, _batches(val, cfg["data"]["batch_size"]),
                                        export_cfg["exact_fraction"], export_cfg["mean_fraction"])
-            for layer in prime_layers(model).values():
-                layer.config.tau_low, layer.config.tau_high = tau
+            apply_thresholds(model, *tau)
 
     distiller = Distiller(model, adapter.forward, train, cfg["distill"], folder.out / "train",
                           batch_size=cfg["data"]["batch_size"])
@@ -235,8 +228,7 @@ def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset,
     if floors:  # the fidelity floor needs the trained surrogates: chosen after stage 2, on the held-out samples
         rows = explore(adapter, model, [val[i]["images"] for i in range(len(val))], export_cfg["mean_fraction"])
         chosen, reachable = choose(rows, floors)
-        for layer in prime_layers(model).values():
-            layer.config.tau_low, layer.config.tau_high = chosen["tau_low"], chosen["tau_high"]
+        apply_thresholds(model, chosen["tau_low"], chosen["tau_high"])
         summary["calibration"] = {"targets": floors, "reachable": reachable, "chosen": chosen, "explored": rows}
         if not reachable:
             log(f"WARNING: no explored point meets {floors}; exported the closest (exact share "

@@ -22,7 +22,8 @@ from .config import PrimeConfig
 from .errors import AlreadyWrappedError, NotWrappedError
 from .policy import MODE_NAMES, make_policy
 
-__all__ = ["wrap", "unwrap", "set_policy", "routing_report", "format_routing_report", "prime_layers", "min_tokens_set_to"]
+__all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts", "format_routing_report",
+           "prime_layers", "min_tokens_set_to"]
 
 
 @dataclass
@@ -126,6 +127,38 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     for path, layer in layers.items():
         layer.policy = policies[path]
     return model
+
+
+def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Module:
+    """Give every layer the routing thresholds (``tau_low``, ``tau_high``): the default of its ``routed``
+    and ``soft`` policies from now on (an artifact on disk: `primeify.export.set_thresholds`)."""
+    from .config import check_thresholds
+
+    layers = _require_layers(model).values()
+    for layer in layers:  # every layer checked before any changes
+        check_thresholds(tau_low, tau_high, layer.config.saliency)
+    for layer in layers:
+        layer.config.tau_low, layer.config.tau_high = tau_low, tau_high
+    return model
+
+
+@contextlib.contextmanager
+def policy_set(model: nn.Module, policy: str, **kwargs: Any) -> Iterator[nn.Module]:
+    """`set_policy` for the duration of a ``with`` block; every layer gets its previous policy back after it
+    (like peft's ``disable_adapter``)."""
+    layers = _require_layers(model)
+    saved = {path: layer.policy for path, layer in layers.items()}
+    set_policy(model, policy, **kwargs)
+    try:
+        yield model
+    finally:
+        for path, layer in layers.items():
+            layer.policy = saved[path]
+
+
+def mode_counts(model: nn.Module) -> dict[str, dict[str, int]]:
+    """Per layer path: heads sent to each mode (``mean``, ``surrogate``, ``exact``) in the last forward."""
+    return {row["layer"]: {mode: row[mode] for mode in MODE_NAMES} for row in routing_report(model)}
 
 
 def routing_report(model: nn.Module) -> list[dict[str, Any]]:

@@ -4,6 +4,7 @@ from torch import nn
 from torch.testing import assert_close
 
 import primeify
+from primeify.adapters import get_adapter
 from primeify import (
     AlreadyWrappedError,
     BackboneMismatchError,
@@ -180,3 +181,28 @@ def test_inspect_reports_targets_and_added_parameters_without_changing_the_model
     added = sum(p.numel() for p in wrapped.parameters() if p.requires_grad)
     assert info["added_parameters"] == added
     assert "blocks.3.attn" in primeify.format_inspection(info)
+
+
+def test_policy_set_restores_each_layers_previous_policy_even_after_an_error():
+    from primeify.surgery import policy_set
+
+    model = primeify.wrap(get_adapter("vggt").tiny_model(), "vggt")
+    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
+    before = {p: layer.policy for p, layer in primeify.prime_layers(model).items()}
+    with pytest.raises(RuntimeError, match="inside"):
+        with policy_set(model, "exact"):
+            assert all(layer.policy.name == "exact" for layer in primeify.prime_layers(model).values())
+            raise RuntimeError("inside")
+    assert {p: layer.policy for p, layer in primeify.prime_layers(model).items()} == before
+
+
+def test_apply_thresholds_checks_every_layer_before_changing_any():
+    from primeify.surgery import apply_thresholds
+
+    model = primeify.wrap(get_adapter("vggt").tiny_model(), "vggt")
+    layers = list(primeify.prime_layers(model).values())
+    with pytest.raises(ValueError, match="tau_low < tau_high"):
+        apply_thresholds(model, 0.3, 0.2)
+    assert all((layer.config.tau_low, layer.config.tau_high) == (0.01, 0.2) for layer in layers)
+    apply_thresholds(model, 0.02, 0.3)
+    assert all((layer.config.tau_low, layer.config.tau_high) == (0.02, 0.3) for layer in layers)

@@ -20,7 +20,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..surgery import prime_layers, routing_report, set_policy
+from ..compare import add_counts, output_errors, run_under
+from ..policy import MODE_NAMES
+from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
 __all__ = ["evaluate", "format_evaluation"]
@@ -50,44 +52,30 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame", icp: int = 0,
              device: str = "cpu", progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Evaluate a wrapped model (its routers trained) sample by sample (each ``images`` (S, 3, H, W))."""
-    layers = prime_layers(model)
-    captured: dict[str, list[Tensor]] = {path: [] for path in layers}
-    hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured[p].append(out)) for path, layer in layers.items()]
-    layer_rows: dict[str, list[dict[str, float]]] = {path: [] for path in layers}
+    layer_rows: dict[str, list[dict[str, float]]] = {path: [] for path in prime_layers(model)}
     output_rows, fidelity_rows, teacher_gt, prime_gt = [], [], [], []
-    mix: dict[str, dict[str, int]] = {path: {"mean": 0, "surrogate": 0, "exact": 0} for path in layers}
-    try:
-        for n, sample in enumerate(samples):
-            images = sample["images"].unsqueeze(0).to(device)  # (1, S, 3, H, W)
-            H, W = images.shape[-2:]
-            for outs in captured.values():
-                outs.clear()
-            set_policy(model, "exact")
-            teacher = adapter.forward(model, images)
-            set_policy(model, "routed")
-            prime = adapter.forward(model, images)
-            for row in routing_report(model):
-                for mode in mix[row["layer"]]:
-                    mix[row["layer"]][mode] += row[mode]
-            for path, (exact_out, routed_out) in captured.items():
-                layer_rows[path].append({k: float(v) for k, v in token_fidelity(routed_out, exact_out).items()})
-            output_rows.append({k: float((prime[k] - v).norm() / v.norm().clamp_min(1e-12))
-                                for k, v in teacher.items() if v.is_floating_point() and k != "images"})
-            g_teacher, g_prime = adapter.geometry(teacher, H, W), adapter.geometry(prime, H, W)
-            fidelity_rows.append(_geometry_metrics(g_prime, g_teacher, None, align, icp))
-            if "depth" in sample and "extrinsics" in sample:
-                truth = {"depth": sample["depth"].unsqueeze(0).to(device),
-                         "extrinsics": sample["extrinsics"].unsqueeze(0).to(device),
-                         "points": sample["world_points"].unsqueeze(0).to(device)}
-                valid = sample["valid"].unsqueeze(0).to(device) if "valid" in sample else None
-                teacher_gt.append(_geometry_metrics(g_teacher, truth, valid, align, icp))
-                prime_gt.append(_geometry_metrics(g_prime, truth, valid, align, icp))
-            if progress is not None:
-                progress(n + 1)
-    finally:
-        for hook in hooks:
-            hook.remove()
-    heads = {mode: sum(m[mode] for m in mix.values()) for mode in ("mean", "surrogate", "exact")}
+    mix: dict[str, dict[str, int]] = {}
+    for n, sample in enumerate(samples):
+        images = sample["images"].unsqueeze(0).to(device)  # (1, S, 3, H, W)
+        H, W = images.shape[-2:]
+        teacher = run_under(adapter.forward, model, images, "exact")
+        prime = run_under(adapter.forward, model, images, "routed")
+        add_counts(mix, prime.modes)
+        for path, rows in layer_rows.items():
+            rows.append({k: float(v) for k, v in token_fidelity(prime.layers[path], teacher.layers[path]).items()})
+        output_rows.append(output_errors(prime.outputs, teacher.outputs))
+        g_teacher, g_prime = adapter.geometry(teacher.outputs, H, W), adapter.geometry(prime.outputs, H, W)
+        fidelity_rows.append(_geometry_metrics(g_prime, g_teacher, None, align, icp))
+        if "depth" in sample and "extrinsics" in sample:
+            truth = {"depth": sample["depth"].unsqueeze(0).to(device),
+                     "extrinsics": sample["extrinsics"].unsqueeze(0).to(device),
+                     "points": sample["world_points"].unsqueeze(0).to(device)}
+            valid = sample["valid"].unsqueeze(0).to(device) if "valid" in sample else None
+            teacher_gt.append(_geometry_metrics(g_teacher, truth, valid, align, icp))
+            prime_gt.append(_geometry_metrics(g_prime, truth, valid, align, icp))
+        if progress is not None:
+            progress(n + 1)
+    heads = {mode: sum(m[mode] for m in mix.values()) for mode in MODE_NAMES}
     total = max(1, sum(heads.values()))
     return {
         "samples": len(output_rows),

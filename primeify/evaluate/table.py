@@ -23,8 +23,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..policy import BINARY
-from ..surgery import prime_layers, routing_report, set_policy
+from ..compare import run_under
+from ..policy import BINARY, MODE_NAMES
+from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
 __all__ = ["ROWS", "fidelity_table", "format_fidelity_table"]
@@ -53,59 +54,44 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
     (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known)."""
     layers = prime_layers(model)
-    captured: dict[str, Tensor] = {}
-    hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured.__setitem__(p, out))
-             for path, layer in layers.items()]
     table: dict[str, Any] = {}
-    try:
-        for count in views:
-            samples = samples_for(count)
-            rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
-                                                for name in ROWS}
-            mixes: dict[str, dict[str, int]] = {name: {"mean": 0, "surrogate": 0, "exact": 0} for name in ROWS}
-            for sample in samples:
-                images = sample["images"][None].to(device)
-                H, W = images.shape[-2:]
-                runs: dict[str, tuple[dict[str, Tensor], dict[str, Tensor]]] = {}
-                set_policy(model, "exact")
-                runs["teacher"] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
-                set_policy(model, "routed")
-                runs["prime"] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
-                report = routing_report(model)
-                heads = {m: sum(r[m] for r in report) for m in ("mean", "surrogate", "exact")}
-                total = sum(heads.values())
-                fractions = tuple(heads[m] / total for m in ("mean", "surrogate", "exact"))
-                _tally(mixes["prime"], report)
-                for name, policy, kwargs in (("random", "fixed", {"fractions": fractions, "order": "random"}),
-                                             ("router+mean", "routed", {"modes": BINARY})):
-                    set_policy(model, policy, **kwargs)  # routed: each layer's own thresholds
-                    runs[name] = (adapter.geometry(adapter.forward(model, images), H, W), dict(captured))
-                    _tally(mixes[name], routing_report(model))
-                teacher_geo, teacher_layers = _first(runs["teacher"][0]), runs["teacher"][1]
-                t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
-                for name, (geo, outs) in runs.items():
-                    geo = _first(geo)
-                    if "depth" in sample:
-                        rows[name]["gt"].append(_scores(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
-                                                        sample["valid"], point_stride))
-                    if name != "teacher":
-                        rows[name]["teacher"].append(_scores(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
-                                                             teacher_geo["points"], t_valid, point_stride))
-                        per_layer = {p: float(token_fidelity(outs[p], teacher_layers[p])["cosine"]) for p in layers}
-                        rows[name]["per_layer"].append(per_layer)
-                        rows[name]["cosine"].append(sum(per_layer.values()) / len(per_layer))
-                mixes["teacher"]["exact"] += total
-            table[str(count)] = {name: {"mix": _shares(mixes[name]), "vs_ground_truth": _mean(rows[name]["gt"]),
-                                        "vs_teacher": _mean(rows[name]["teacher"]),
-                                        "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
-                                        if rows[name]["cosine"] else 1.0,
-                                        "layer_cosines": _mean(rows[name]["per_layer"])}
-                                 for name in ROWS}
-            table[str(count)]["samples"] = len(samples)
-    finally:
-        for hook in hooks:
-            hook.remove()
-        set_policy(model, "routed")
+    for count in views:
+        samples = samples_for(count)
+        rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
+                                            for name in ROWS}
+        mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in ROWS}
+        for sample in samples:
+            images = sample["images"][None].to(device)
+            H, W = images.shape[-2:]
+            runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
+                    "prime": run_under(adapter.forward, model, images, "routed")}
+            heads = _heads(runs["prime"].modes)
+            total = sum(heads.values())
+            fractions = tuple(heads[m] / total for m in MODE_NAMES)
+            runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random")
+            runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
+            geometry = {name: _first(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
+            teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
+            t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
+            for name, run in runs.items():
+                geo = geometry[name]
+                mixes[name] = {m: mixes[name][m] + n for m, n in _heads(run.modes).items()}
+                if "depth" in sample:
+                    rows[name]["gt"].append(_scores(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
+                                                    sample["valid"], point_stride))
+                if name != "teacher":
+                    rows[name]["teacher"].append(_scores(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
+                                                         teacher_geo["points"], t_valid, point_stride))
+                    per_layer = {p: float(token_fidelity(run.layers[p], teacher_layers[p])["cosine"]) for p in layers}
+                    rows[name]["per_layer"].append(per_layer)
+                    rows[name]["cosine"].append(sum(per_layer.values()) / len(per_layer))
+        table[str(count)] = {name: {"mix": _shares(mixes[name]), "vs_ground_truth": _mean(rows[name]["gt"]),
+                                    "vs_teacher": _mean(rows[name]["teacher"]),
+                                    "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
+                                    if rows[name]["cosine"] else 1.0,
+                                    "layer_cosines": _mean(rows[name]["per_layer"])}
+                             for name in ROWS}
+        table[str(count)]["samples"] = len(samples)
     return {"views": table, "point_stride": point_stride}
 
 
@@ -113,10 +99,9 @@ def _first(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v[0].float().cpu() for k, v in outputs.items()}
 
 
-def _tally(mix: dict[str, int], report: list[dict[str, Any]]) -> None:
-    for row in report:
-        for mode in mix:
-            mix[mode] += row[mode]
+def _heads(modes: dict[str, dict[str, int]]) -> dict[str, int]:
+    """Heads per mode over every layer of a pass."""
+    return {m: sum(layer[m] for layer in modes.values()) for m in MODE_NAMES}
 
 
 def _shares(mix: dict[str, int]) -> dict[str, float]:
