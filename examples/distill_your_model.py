@@ -13,7 +13,7 @@ from torch import nn
 
 import primeify
 from primeify.calibrate import calibrate_thresholds
-from primeify.distill.trainer import Distiller
+from primeify.distill import Distiller
 from primeify.export import set_thresholds
 from primeify.recipe import validate_recipe
 from primeify.reference import ReferenceAttention

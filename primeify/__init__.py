@@ -26,13 +26,17 @@ from .errors import (
     UnsupportedModuleError,
     WeightsError,
 )
+from .distill import Distiller
 from .export import load, save
 from .policy import POLICY_NAMES
+from .recipe import RecipeError
 from .router import HeadRouter
 from .spec import AttentionSpec
 from .summary import format_inspection, inspect
 from .surgery import (
+    apply_thresholds,
     format_routing_report,
+    policy_set,
     prime_layers,
     routing_report,
     set_policy,
@@ -47,6 +51,8 @@ __all__ = [
     "wrap",
     "unwrap",
     "set_policy",
+    "policy_set",
+    "apply_thresholds",
     "routing_report",
     "format_routing_report",
     "prime_layers",
@@ -61,6 +67,8 @@ __all__ = [
     "SurrogateAttention",
     "AttentionSpec",
     "POLICY_NAMES",
+    "Distiller",
+    "RecipeError",
     "PrimeifyError",
     "AlreadyWrappedError",
     "NotWrappedError",

@@ -20,17 +20,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import PrimeConfig
-from .distill.losses import latent_loss, router_loss
-from .distill.targets import attention_targets
 from .dropout import derive_seed
 from .errors import NonFiniteInputError
 from .policy import (
     EXACT,
     MEAN,
     SURROGATE,
-    DistillPolicy,
     ExactPolicy,
     FixedPolicy,
+    LayerPolicy,
     Policy,
     RoutedPolicy,
     SoftPolicy,
@@ -39,7 +37,7 @@ from .router import HeadRouter
 from .spec import AttentionSpec
 from .surrogate import SurrogateAttention
 
-__all__ = ["PrimeAttention"]
+__all__ = ["PrimeAttention", "every_pair"]
 
 _OWN_CHILDREN = ("base", "router", "surrogate")
 
@@ -73,7 +71,6 @@ class PrimeAttention(nn.Module):
         self.policy: Policy = ExactPolicy()
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
         self.last_saliency: Tensor | None = None  # (B, H) saliencies of the last routed forward
-        self.last_losses: dict[str, Tensor] = {}  # layer-local losses of the last "distill" forward
         # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
         # function of the sample, not of the batch or the global RNG. None: ordinary dropout.
         self.dropout_seeds: list[int] | None = None
@@ -112,10 +109,11 @@ class PrimeAttention(nn.Module):
         self.spec.check_routable(call, self.path)
         q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
         mask = self.spec.mask(call)
-        if isinstance(self.policy, DistillPolicy):
+        if isinstance(self.policy, LayerPolicy):  # e.g. stage 1 of distillation: the policy computes the layer
             self._check_routable(mask)
-            out, s = self._distill(q, k, v, self.policy)
+            out, s = self.policy.forward_layer(self, q, k, v)  # (B, H, N, d), (B, H)
             self._check_finite(x, s)
+            self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), self._saliency(s, N))
             y = out.transpose(1, 2)  # (B, N, H, d)
         else:
             self._check_routable(mask)
@@ -154,7 +152,7 @@ class PrimeAttention(nn.Module):
         sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
         if sur_b.numel():
             qk = (q[sur_b, sur_h], k[sur_b, sur_h]) if self.surrogate.needs_qk else ()
-            seeds = self._pair_seeds(sur_b, sur_h)
+            seeds = self.pair_seeds(sur_b, sur_h)
             y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk, seeds=seeds)  # (S, N, d)
         mean_b, mean_h = (modes == MEAN).nonzero(as_tuple=True)
         if mean_b.numel():
@@ -166,7 +164,7 @@ class PrimeAttention(nn.Module):
         B, H, N, d = v.shape
         heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
         qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
-        seeds = self._pair_seeds(*_every_pair(B, H))
+        seeds = self.pair_seeds(*every_pair(B, H))
         surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk,
                                    seeds=seeds).view(B, H, N, d)
         mean = v.mean(dim=2, keepdim=True)  # (B, H, 1, d)
@@ -174,25 +172,7 @@ class PrimeAttention(nn.Module):
         y = w[:, :, MEAN] * mean + w[:, :, SURROGATE] * surrogate + w[:, :, EXACT] * self._attention(q, k, v)
         return y.transpose(1, 2)  # (B, N, H, d)
 
-    def _distill(self, q: Tensor, k: Tensor, v: Tensor, policy: DistillPolicy) -> tuple[Tensor, Tensor]:
-        """Stage 1: the exact output (B, H, N, d) and saliencies (B, H); keeps the router and surrogate losses."""
-        B, H, N, d = v.shape
-        targets = attention_targets(q, k, v, scale=self.spec.scale(self.base))
-        r, s = self.router(q, k)  # (B, H, N), (B, H)
-        heads = torch.arange(H, device=v.device).repeat(B)
-        # The surrogate learns on the router's current routing, detached: each loss trains one module.
-        qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
-        seeds = self._pair_seeds(*_every_pair(B, H))
-        y_hat = self.surrogate(v.reshape(B * H, N, d), r.detach().reshape(B * H, N), heads, *qk,
-                               seeds=seeds).view(B, H, N, d)
-        self.last_losses = {
-            "router": router_loss(r, targets.p, policy.peak_weight),
-            "latent": latent_loss(y_hat - v, targets.delta(v), policy.cos_weight),
-        }
-        self._record(torch.full((B, H), EXACT, dtype=torch.long, device=v.device), self._saliency(s, N))
-        return targets.out, s
-
-    def _pair_seeds(self, samples: Tensor, heads: Tensor) -> list[int] | None:
+    def pair_seeds(self, samples: Tensor, heads: Tensor) -> list[int] | None:
         """Dropout seeds of (sample, head) pairs from the samples' `dropout_seeds`; None when no dropout draws them."""
         if self.dropout_seeds is None or not self.surrogate.training or self.surrogate.dropout.p == 0:
             return None
@@ -232,7 +212,7 @@ class PrimeAttention(nn.Module):
         return f"policy={self.policy!r}"
 
 
-def _every_pair(batch: int, heads: int) -> tuple[Tensor, Tensor]:
+def every_pair(batch: int, heads: int) -> tuple[Tensor, Tensor]:
     """(sample, head) indices of all pairs in (B, H) order, on the CPU: seeding them needs no device sync."""
     return torch.arange(batch).repeat_interleave(heads), torch.arange(heads).repeat(batch)
 

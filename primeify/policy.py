@@ -7,15 +7,16 @@
 - ``soft``: training-time mixture of all three modes (see `SoftPolicy.weights`).
 - ``fixed``: each sample's heads ranked by saliency and split in given proportions, for
   benchmarks and calibration while routers are untrained.
-- ``distill``: stage-1 training. The exact output flows on (the model is its own teacher);
-  beside it every head's router and surrogate run and their losses against the exact
-  attention are kept on the layer.
+
+A `LayerPolicy` computes the layer itself from its q, k, v: distillation's stage 1
+(`primeify.distill.stage1.Stage1Policy`) is one, set by the trainer as a policy object.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any, ClassVar, Union
 
 import torch
@@ -35,15 +36,24 @@ __all__ = [
     "RoutedPolicy",
     "SoftPolicy",
     "FixedPolicy",
-    "DistillPolicy",
+    "LayerPolicy",
+    "Mode",
     "Policy",
     "POLICY_NAMES",
     "make_policy",
     "split_counts",
 ]
 
-MEAN, SURROGATE, EXACT = 0, 1, 2
-MODE_NAMES = ("mean", "surrogate", "exact")
+class Mode(IntEnum):
+    """A head's compute mode (an index into (B, H, 3) mode weights, and the value of ``last_modes``)."""
+
+    MEAN = 0
+    SURROGATE = 1
+    EXACT = 2
+
+
+MEAN, SURROGATE, EXACT = Mode.MEAN, Mode.SURROGATE, Mode.EXACT
+MODE_NAMES = tuple(mode.name.lower() for mode in Mode)  # ("mean", "surrogate", "exact")
 
 
 @dataclass(frozen=True)
@@ -55,7 +65,7 @@ class ExactPolicy:
     name: ClassVar[str] = "exact"
 
 
-ALL_MODES = ("mean", "surrogate", "exact")
+ALL_MODES = MODE_NAMES
 BINARY = ("mean", "exact")  # the paper's binary-routing ablation: no surrogate
 PAPER_STAGE2 = ("surrogate", "exact")  # the paper's stage-2 mixture: mean pooling comes in at export
 
@@ -179,17 +189,22 @@ class FixedPolicy:
         return modes
 
 
-@dataclass(frozen=True)
-class DistillPolicy:
-    """Layer-local distillation; ``peak_weight`` and ``cos_weight`` are the losses' lambdas."""
+class LayerPolicy:
+    """A policy that computes the layer from its q, k, v itself (stage 1 of distillation is one).
 
-    peak_weight: float = 1.0
-    cos_weight: float = 1.0
-    name: ClassVar[str] = "distill"
+    `forward_layer` gets the layer and its q, k, v (B, H, N, d) and returns the attention output
+    (B, H, N, d) and the routers' saliencies (B, H) in the router's own units; the layer records every
+    head as exact.
+    """
+
+    name: ClassVar[str] = "layer"
+
+    def forward_layer(self, layer: Any, q: Tensor, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
 
 
-Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, DistillPolicy]
-_POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, DistillPolicy)}
+Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, LayerPolicy]
+_POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy)}
 POLICY_NAMES = tuple(_POLICIES)
 
 
@@ -208,8 +223,7 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
                     "modes": BINARY if config.routing == "binary" else ALL_MODES}
     if policy == "soft":
         defaults["temperature"] = config.soft_temperature
-    allowed = set(defaults) | {"fixed": {"fractions", "order", "seed"}, "distill": {"peak_weight", "cos_weight"},
-                               "exact": {"observe"}}.get(policy, set())
+    allowed = set(defaults) | {"fixed": {"fractions", "order", "seed"}, "exact": {"observe"}}.get(policy, set())
     unknown = sorted(set(kwargs) - allowed)
     if unknown:
         raise TypeError(f"policy {policy!r} takes {sorted(allowed) or 'no options'}, got unknown {unknown}")

@@ -104,16 +104,16 @@ def test_each_sample_is_routed_on_its_own():
         assert_close(batched[b:b + 1], alone[b], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("policy", ["soft", "distill", "routed"])
+@pytest.mark.parametrize("policy", ["soft", "stage1", "routed"])
 def test_seeded_surrogate_dropout_follows_the_sample_not_the_batch(policy):
     """With a dropout seed per sample, a training batch split in parts drops out as the whole batch:
     what lets a batch split over processes train as on one."""
-    from primeify.policy import DistillPolicy
+    from primeify.distill.stage1 import Stage1Policy
 
     base, prime = make_layer()  # the default surrogate dropout, 0.1
     x, pos = inputs(3)
     x[1] = x[1] * 0.01 + x[1, :1]  # all three modes occur under the tertile policy
-    prime.policy = {"soft": SoftPolicy(0.01, 0.2, temperature=1.0), "distill": DistillPolicy(),
+    prime.policy = {"soft": SoftPolicy(0.01, 0.2, temperature=1.0), "stage1": Stage1Policy(),
                     "routed": tertile_policy(prime, x, pos)}[policy]
     prime.train()
     outputs = []
@@ -179,8 +179,8 @@ def test_bad_calls_are_rejected():
         prime(x, pos, pos=pos)
 
 
-def test_distill_policy_outputs_exact_and_trains_both_modules_from_their_losses():
-    from primeify.policy import DistillPolicy
+def test_stage1_policy_outputs_exact_and_trains_both_modules_from_their_losses():
+    from primeify.distill.stage1 import Stage1Policy
 
     base, prime = make_layer()
     for p in base.parameters():
@@ -188,10 +188,10 @@ def test_distill_policy_outputs_exact_and_trains_both_modules_from_their_losses(
     x, pos = inputs(2)
     with torch.no_grad():
         expected = base(x, pos=pos)
-    prime.policy = DistillPolicy()
+    prime.policy = Stage1Policy()
     out = prime(x, pos=pos)
     assert_close(out, expected, atol=1e-5, rtol=0)
-    losses = prime.last_losses
+    losses = prime.policy.losses
     assert set(losses) == {"router", "latent"} and all(float(v.detach()) > 0 for v in losses.values())
     losses["router"].backward(retain_graph=True)
     assert prime.router.gate_out.grad is not None and prime.surrogate.fc1_v.grad is None

@@ -19,9 +19,12 @@ def test_calibration_quantiles_are_of_saliencies_on_the_teachers_hidden_states()
     batches = [torch.stack([d["images"] for d in data[i:i + 2]]) for i in (0, 2)]
     tau = calibrate_thresholds(model, lambda m, x: {"out": m(x)}, batches, exact_fraction=0.25, mean_fraction=0.5)
 
-    # Reference: the distill policy lets every layer's exact output flow on and records the routers' saliencies.
-    primeify.set_policy(model, "distill")
+    # Reference: stage 1 lets every layer's exact output flow on and records the routers' saliencies.
+    from primeify.distill.stage1 import Stage1Policy
+
     layers = list(primeify.prime_layers(model).values())
+    for layer in layers:
+        layer.policy = Stage1Policy()
     saliencies = []
     with torch.no_grad():
         for start in (0, 2):

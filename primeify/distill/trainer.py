@@ -47,6 +47,7 @@ from .checkpoint import (
     set_rng_state,
     truncate_jsonl,
 )
+from .stage1 import Stage1Policy
 
 __all__ = ["Distiller", "StageSummary", "STAGES"]
 
@@ -135,8 +136,8 @@ class Distiller:
     # -- the two losses ----------------------------------------------------------------------------
     def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, float]]:
         self.forward_fn(model, images)
-        router = torch.stack([layer.last_losses["router"] for layer in layers.values()]).mean()
-        latent = torch.stack([layer.last_losses["latent"] for layer in layers.values()]).mean()
+        router = torch.stack([layer.policy.losses["router"] for layer in layers.values()]).mean()
+        latent = torch.stack([layer.policy.losses["latent"] for layer in layers.values()]).mean()
         return router + latent, {"router": float(router.detach()), "latent": float(latent.detach())}
 
     def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, float]]:
@@ -278,7 +279,8 @@ class Distiller:
             start, history, seconds = state["stage_step"], state["history"], state["seconds"]
             self._truncate_log(state["global_step"])
         if stage == "stage1":
-            set_policy(self.raw_model, "distill", peak_weight=cfg["peak_weight"], cos_weight=cfg["cos_weight"])
+            for layer in layers.values():  # one policy per layer: each keeps its layer's losses
+                layer.policy = Stage1Policy(cfg["peak_weight"], cfg["cos_weight"])
         loss_fn = self._stage1_loss if stage == "stage1" else self._stage2_loss
         # The base model runs in eval mode (the teacher must not drop out); only the new modules train.
         self.raw_model.eval()
