@@ -32,7 +32,7 @@ from .policy import POLICY_NAMES
 from .recipe import RecipeError
 from .router import HeadRouter
 from .spec import AttentionSpec
-from .summary import format_inspection, inspect
+from .inspection import format_inspection, inspect
 from .surgery import (
     apply_thresholds,
     format_routing_report,

@@ -95,7 +95,7 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from .summary import format_inspection, inspect
+    from .inspection import format_inspection, inspect
 
     from .teachers.source import resolve_teacher
 

@@ -54,9 +54,9 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     ``tuned_base`` adds base weights that distillation tuned (``<target>.base.qkv.weight``, ...), while the
     model holds the original ones: the fingerprint is of the original weights, which the artifact loads onto.
     """
-    from .surgery import _require_layers
+    from .surgery import prime_layers
 
-    layers = _require_layers(model)
+    layers = prime_layers(model, required=True)
     state = model.primeify_state
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)

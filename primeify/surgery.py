@@ -31,14 +31,16 @@ class WrapState:
     """What `unwrap` and `save` need to know, kept on the model as ``model.primeify_state``."""
 
     backbone: str
-    targets: list[str]
     config: PrimeConfig
     requires_grad: dict[str, bool]
 
 
-def prime_layers(model: nn.Module) -> dict[str, PrimeAttention]:
-    """The PrimeAttention layers of ``model`` by path, in module order."""
-    return {name: m for name, m in model.named_modules() if isinstance(m, PrimeAttention)}
+def prime_layers(model: nn.Module, *, required: bool = False) -> dict[str, PrimeAttention]:
+    """The PrimeAttention layers of ``model`` by path, in module order (``required``: `NotWrappedError` if none)."""
+    layers = {name: m for name, m in model.named_modules() if isinstance(m, PrimeAttention)}
+    if required and not layers:
+        raise NotWrappedError(f"{type(model).__name__} holds no PrimeAttention layer; call primeify.wrap(model) first")
+    return layers
 
 
 def wrap(
@@ -95,7 +97,7 @@ def wrap(
         _replace(model, path, prime)
         for param in prime.prime_parameters().values():
             param.requires_grad_(True)
-    model.primeify_state = WrapState(adapter.name, list(paths), config, flags)
+    model.primeify_state = WrapState(adapter.name, config, flags)
     if loaded is not None:
         loaded.load_into(primes)
         set_policy(model, "routed")
@@ -122,7 +124,7 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     Thresholds and the soft temperature default to each layer's config; ``fixed`` takes
     ``fractions=(mean, surrogate, exact)``. All layers are validated before any is switched.
     """
-    layers = _require_layers(model)
+    layers = prime_layers(model, required=True)
     policies = {path: make_policy(policy, layer.config, **kwargs) for path, layer in layers.items()}
     for path, layer in layers.items():
         layer.policy = policies[path]
@@ -134,7 +136,7 @@ def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Mo
     and ``soft`` policies from now on (an artifact on disk: `primeify.export.set_thresholds`)."""
     from .config import check_thresholds
 
-    layers = _require_layers(model).values()
+    layers = prime_layers(model, required=True).values()
     for layer in layers:  # every layer checked before any changes
         check_thresholds(tau_low, tau_high, layer.config.saliency)
     for layer in layers:
@@ -146,7 +148,7 @@ def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Mo
 def policy_set(model: nn.Module, policy: str, **kwargs: Any) -> Iterator[nn.Module]:
     """`set_policy` for the duration of a ``with`` block; every layer gets its previous policy back after it
     (like peft's ``disable_adapter``)."""
-    layers = _require_layers(model)
+    layers = prime_layers(model, required=True)
     saved = {path: layer.policy for path, layer in layers.items()}
     set_policy(model, policy, **kwargs)
     try:
@@ -164,7 +166,7 @@ def mode_counts(model: nn.Module) -> dict[str, dict[str, int]]:
 def routing_report(model: nn.Module) -> list[dict[str, Any]]:
     """Per layer: heads sent to each mode in the last forward, summed over the batch."""
     rows = []
-    for path, layer in _require_layers(model).items():
+    for path, layer in prime_layers(model, required=True).items():
         modes = layer.last_modes
         counts = [0, 0, 0] if modes is None else torch.bincount(modes.flatten(), minlength=3).tolist()
         rows.append({
@@ -204,13 +206,6 @@ def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int) -> Iterator[
     finally:
         for layer, old in zip(layers, saved):
             layer.config.min_tokens = old
-
-
-def _require_layers(model: nn.Module) -> dict[str, PrimeAttention]:
-    layers = prime_layers(model)
-    if not layers:
-        raise NotWrappedError(f"{type(model).__name__} holds no PrimeAttention layer; call primeify.wrap(model) first")
-    return layers
 
 
 def _replace(model: nn.Module, path: str, module: nn.Module) -> None:

@@ -8,27 +8,12 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["median_time", "median_times"]
+__all__ = ["median_times"]
 
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def median_time(fn: Callable[[], object], *, warmup: int = 1, repeats: int = 5, device: torch.device | str = "cpu") -> float:
-    """Median seconds of ``fn()`` over ``repeats`` runs after ``warmup`` discarded runs."""
-    device = torch.device(device)
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def median_times(fns: dict[str, Callable[[], object]], *, warmup: int = 1, repeats: int = 5,

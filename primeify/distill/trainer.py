@@ -26,7 +26,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,15 +80,13 @@ class Distiller:
         out_dir: where checkpoints and ``log.jsonl`` go.
         batch_size: samples per optimizer micro-step, over all processes together.
         accelerator: an `accelerate.Accelerator`; one is made (mixed precision per the recipe) if None.
-        collate: stacks samples into a batch; defaults to stacking ``images``.
     """
 
     def __init__(self, model: nn.Module, forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], dataset: Dataset,
-                 distill: dict[str, Any], out_dir: str | Path, *, batch_size: int = 1, accelerator: Any = None,
-                 collate: Callable[[Sequence[dict[str, Any]]], dict[str, Any]] | None = None) -> None:
+                 distill: dict[str, Any], out_dir: str | Path, *, batch_size: int = 1, accelerator: Any = None) -> None:
         if not prime_layers(model):
             raise ValueError("Distiller needs a wrapped model: call primeify.wrap(model) first")
-        self.model, self.forward_fn, self.dataset, self.cfg = model, forward, dataset, distill
+        self.forward_fn, self.dataset, self.cfg = forward, dataset, distill
         self.out_dir = Path(out_dir)
         self.accelerator = accelerator or _make_accelerator(distill["mixed_precision"])
         world = self.accelerator.num_processes
@@ -98,7 +96,6 @@ class Distiller:
         self.batches_per_epoch = len(dataset) // batch_size
         if self.batches_per_epoch == 0:
             raise ValueError(f"{len(dataset)} training samples are fewer than one batch of {batch_size}")
-        self.collate = collate or (lambda samples: {"images": torch.stack([s["images"] for s in samples])})
         self.log_file = self.out_dir / "log.jsonl"
         self.raw_model = model
         # The teacher of stage 2 is the original model: with tuned projections its own q/k/v and output
@@ -294,7 +291,7 @@ class Distiller:
             for micro in range(cfg["grad_accum"]):
                 index = step * cfg["grad_accum"] + micro  # of the micro-batch in the stage
                 indices = self._indices(stage, index)
-                images = self.collate([self.dataset[i] for i in indices])["images"].to(acc.device)
+                images = torch.stack([self.dataset[i]["images"] for i in indices]).to(acc.device)
                 sync = micro == cfg["grad_accum"] - 1
                 with (contextlib.nullcontext() if sync else acc.no_sync(model)), acc.autocast(), \
                         self._sample_dropout(layers, stage, index, indices):
