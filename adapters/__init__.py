@@ -13,7 +13,7 @@ from .pi3 import Pi3Adapter
 from .vggt import VGGTAdapter
 from .vggt_omega import VGGTOmegaAdapter
 
-__all__ = ["Adapter", "resolve_targets", "get_adapter", "detect_adapter", "list_backbones"]
+__all__ = ["Adapter", "resolve_targets", "get_adapter", "detect_adapter", "list_backbones", "register_adapter"]
 
 # Detection tries them in this order; generic is never detected, only named.
 _ADAPTERS: dict[str, Adapter] = {
@@ -26,6 +26,20 @@ _ADAPTERS: dict[str, Adapter] = {
         GenericAdapter(),
     )
 }
+
+
+def register_adapter(adapter: Adapter, *, replace: bool = False) -> Adapter:
+    """Add a backbone: ``adapter.name`` becomes a ``--backbone`` / ``wrap(model, backbone=...)`` name, and
+    `detect_adapter` tries it before the generic adapter. An existing name is refused unless ``replace``."""
+    if not isinstance(adapter, Adapter) or not getattr(adapter, "name", None):
+        raise TypeError(f"register_adapter needs an Adapter instance with a name, got {adapter!r}")
+    if adapter.name in _ADAPTERS and not replace:
+        raise ValueError(f"backbone {adapter.name!r} is already registered ({type(_ADAPTERS[adapter.name]).__name__}); "
+                         "pass replace=True to override it")
+    generic = _ADAPTERS.pop("generic")  # generic stays last: it is never detected, only named
+    _ADAPTERS[adapter.name] = adapter
+    _ADAPTERS["generic"] = generic
+    return adapter
 
 
 def list_backbones() -> list[str]:

@@ -18,6 +18,7 @@ against upstream also compares the math kernel with the default one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,12 +26,13 @@ from typing import Any
 from torch import Tensor, nn
 
 from primeify.spec import AttentionSpec, BoundCall
-from primeify.twins.pi3 import target_size as _pi3_target_size
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict
 from .common import find_submodules, flatten_outputs, join_path
 
-__all__ = ["Pi3Adapter", "Pi3AttentionSpec"]
+__all__ = ["Pi3Adapter", "Pi3AttentionSpec", "PIXEL_LIMIT"]
+
+PIXEL_LIMIT = 255_000  # upstream's image budget
 
 _EXPECTED = ("Pi3 decoder (a submodule with a ModuleList `decoder` of an even number of blocks with "
              "`.attn.qkv` and `.attn.rope`, and a 4-D `register_token` Parameter)")
@@ -112,9 +114,18 @@ class Pi3Adapter(Adapter):
 
     # -- images ----------------------------------------------------------------------------------
     def target_size(self, height: int, width: int) -> tuple[int, int]:
-        """Upstream's 255,000-pixel budget on the 14-pixel grid (1080x1920 -> 378x672, 480x640 -> 434x574)."""
-        new_w, new_h = _pi3_target_size(width, height, patch=self.patch_size)
-        return new_h, new_w
+        """Upstream ``load_images_as_tensor``: sides multiples of 14 near the image's aspect ratio, at most
+        255,000 pixels (1080x1920 -> 378x672, 480x640 -> 434x574)."""
+        p = self.patch_size
+        scale = math.sqrt(PIXEL_LIMIT / (width * height)) if width * height > 0 else 1.0
+        w_t, h_t = width * scale, height * scale
+        k, m = round(w_t / p), round(h_t / p)  # patches across and down
+        while (k * p) * (m * p) > PIXEL_LIMIT:
+            if k / m > w_t / h_t:
+                k -= 1
+            else:
+                m -= 1
+        return max(1, m) * p, max(1, k) * p
 
     # -- building --------------------------------------------------------------------------------
     def tiny_model(self, seed: int = 0) -> nn.Module:

@@ -32,8 +32,6 @@ same SVD orthogonalisation. Extra keyword-only constructor arguments (upstream h
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -43,22 +41,6 @@ from .stem import ConvStem
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
-PIXEL_LIMIT = 255_000
-
-
-def target_size(width: int, height: int, pixel_limit: int = PIXEL_LIMIT, patch: int = 14) -> tuple[int, int]:
-    """Upstream ``load_images_as_tensor`` resize rule: (W, H) multiples of 14 with W*H <= pixel_limit."""
-    scale = math.sqrt(pixel_limit / (width * height)) if width * height > 0 else 1.0
-    w_t, h_t = width * scale, height * scale
-    k, m = round(w_t / patch), round(h_t / patch)
-    while (k * patch) * (m * patch) > pixel_limit:
-        if k / m > w_t / h_t:
-            k -= 1
-        else:
-            m -= 1
-    return max(1, k) * patch, max(1, m) * patch
-
-
 class Mlp(nn.Module):
     def __init__(self, in_features: int, hidden_features: int, bias: bool = True) -> None:
         super().__init__()
