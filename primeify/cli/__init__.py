@@ -1,0 +1,118 @@
+"""The ``primeify`` command line: one module per command, each a thin layer over a library function.
+
+Exit codes: 0 success, 1 runtime failure, 2 bad usage, 130 interrupted (Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from . import bench, calibrate, convert, evaluate, inspection, recipes, teacher
+from .common import UsageError
+
+__all__ = ["main", "UsageError"]
+
+COMMANDS = (convert, inspection, evaluate, calibrate, teacher, recipes, bench)  # in --help order
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every command and subcommand takes --verbose (subparsers are made of the parser's own class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # SUPPRESS: a subcommand's default must not undo `primeify --verbose COMMAND`
+        self.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                          help="show the libraries' INFO log lines too (on stderr; by default WARNING and above)")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from ..adapters import list_backbones
+
+    parser = _Parser(prog="primeify", description="Routed mixture-of-heads global attention (VGGT-Prime).")
+    parser.add_argument("--version", action="version", version=f"primeify {_version()}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.required = True
+    backbones = list_backbones()
+    for command in COMMANDS:
+        command.add_parser(commands, backbones)
+    return parser
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+def _configure_logging(verbose: bool) -> None:
+    """Log records go to stderr, never to stdout where --json output goes: WARNING and above, INFO with --verbose.
+
+    The libraries' records and Depth Anything 3's (its adapter routes upstream's print-based logger into `logging`).
+    """
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO if verbose else logging.WARNING,
+                        format="%(name)s: %(levelname)s: %(message)s")
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """What can be refused before any work: a backbone the CLI cannot build, --plot without matplotlib."""
+    if getattr(args, "backbone", None) == "generic":
+        from ..adapters.generic import NO_BUILTIN_MODEL
+
+        raise UsageError(f"--backbone generic: {NO_BUILTIN_MODEL}")
+    if getattr(args, "plot", None):
+        from ..plots import pyplot
+
+        try:
+            pyplot()
+        except ImportError as exc:
+            raise UsageError(str(exc)) from None
+
+
+def _interrupted(args: argparse.Namespace, argv: Sequence[str]) -> str:
+    """One line for Ctrl-C: where the run stopped and, for the long runs, the command that continues it."""
+    from ..progress import open_bars
+
+    bars = open_bars()
+    for bar in bars:  # a terminal's bar ends its line; the plain lines say no more than the message below
+        bar.close(summary=False)
+    where = f"interrupted at {bars[-1].desc} step {bars[-1].n}/{bars[-1].total}" if bars else "interrupted"
+    if args.command != "convert" and (args.command, getattr(args, "action", None)) != ("teacher", "train"):
+        return where
+    from ..distill.checkpoint import latest_checkpoint
+
+    checkpoint = latest_checkpoint(Path(args.out) / "train")
+    if checkpoint is None:  # nothing to lose: the same command starts the run again (see primeify.runs)
+        return f"{where}, before the first checkpoint; `{shlex.join(['primeify', *argv])}` starts the run again"
+    words = ["primeify", *(word for word in argv if word not in ("--resume", "--overwrite")), "--resume"]
+    return f"{where}; `{shlex.join(words)}` continues the run from {checkpoint.name}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    _configure_logging(getattr(args, "verbose", False))
+    from ..errors import BackboneMismatchError, PrimeifyError
+    from ..processes import finish
+    from ..recipe import RecipeError
+
+    try:
+        _check_inputs(args)
+        return finish(args.func(args))  # under a launcher every process leaves together
+    except KeyboardInterrupt:
+        print(f"primeify: {_interrupted(args, argv)}", file=sys.stderr)
+        return 130
+    except UsageError as exc:
+        parser.exit(2, f"primeify: error: {exc}\n")
+    except (RecipeError, BackboneMismatchError, FileExistsError, FileNotFoundError, ValueError, TypeError) as exc:
+        print(f"primeify: error: {exc}", file=sys.stderr)  # bad input: usage, recipe, paths, weights
+        return 2
+    except (PrimeifyError, RuntimeError, OSError, ImportError) as exc:
+        print(f"primeify: error: {exc}", file=sys.stderr)
+        return 1

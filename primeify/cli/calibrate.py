@@ -1,0 +1,70 @@
+"""`primeify calibrate`: an artifact's thresholds for a target (`primeify.calibrate`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from .common import UsageError, adapter_for, preset_argument, samples_for_args, teacher_for
+
+__all__ = ["add_parser", "run"]
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import wrap
+    from ..calibrate import choose, explore, format_tradeoff, parse_targets
+    from ..export import set_thresholds
+
+    try:
+        targets = parse_targets(args.target)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    adapter = adapter_for(args)
+    model, teacher = teacher_for(adapter, args.weights, args.artifact)
+    model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
+    samples = [s["images"] for s in samples_for_args(args, adapter, teacher)]
+    rows = explore(adapter, model, samples, args.mean_fraction)
+    chosen, reachable = choose(rows, targets)
+    wanted = ", ".join(f"{k}={v:g}" for k, v in targets.items())
+    record = {"targets": targets, "reachable": reachable, "chosen": chosen, "explored": rows, "samples": len(samples),
+              "data": args.data or "synthetic scenes", "mean_fraction": args.mean_fraction}
+    if args.json:
+        print(json.dumps(record, indent=2))
+    else:
+        print(f"{teacher['description']}; {len(samples)} samples; targets {wanted}")
+        print(format_tradeoff(rows, chosen))
+    if not reachable:
+        print(f"primeify: error: no explored point meets {wanted}; the closest is exact share "
+              f"{chosen['mix']['exact']:.3f}, AUC@30 vs teacher {chosen['auc_vs_teacher']:.4f}, AbsRel vs teacher "
+              f"{chosen['abs_rel_vs_teacher']:.4f}; the artifact was left unchanged (loosen a target)", file=sys.stderr)
+        return 1
+    set_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
+    if not args.json:
+        print(f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g} written to {args.artifact}")
+    return 0
+
+
+def add_parser(commands: Any, backbones: list[str]) -> None:
+    calibrate = commands.add_parser("calibrate", help="choose an artifact's thresholds for a target: exact-head budget "
+                                    "or fidelity floor", description="Explore exact-head shares on the teacher's hidden "
+                                    "states, check each on the routed model, and write the cheapest point meeting every "
+                                    "--target into the artifact (an unreachable target leaves it unchanged, exit 1).")
+    calibrate.add_argument("--backbone", required=True, choices=backbones)
+    calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
+    calibrate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came from)")
+    preset_argument(calibrate)
+    calibrate.add_argument("--target", action="append", required=True, metavar="KEY=VALUE",
+                           help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
+                           "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")
+    calibrate.add_argument("--data", help="image folders to calibrate on (default: held-out synthetic scenes)")
+    calibrate.add_argument("--samples", type=int, default=8)
+    calibrate.add_argument("--views", type=int, default=8)
+    calibrate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    calibrate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    calibrate.add_argument("--mean-fraction", type=float, default=0.5, help="share of heads mean-pooled at each point")
+    calibrate.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
+    calibrate.add_argument("--device", default="cpu")
+    calibrate.add_argument("--json", action="store_true")
+    calibrate.set_defaults(func=run)

@@ -1,0 +1,108 @@
+"""What the commands share: argument types and flags, and how a command finds its model and samples."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+__all__ = ["UsageError", "floats", "ints", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
+           "with_matching_truth", "preset_argument", "run_arguments"]
+
+
+class UsageError(Exception):
+    """Bad arguments: exit code 2."""
+
+
+def floats(text: str, count: int | None = None) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if count is not None and len(values) != count:
+        raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
+    return values
+
+
+def ints(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def min_tokens_arg(text: str) -> str:
+    if text != "auto" and not (text.isdigit()):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a non-negative integer, got {text!r}")
+    return text
+
+
+def adapter_for(args: argparse.Namespace) -> Any:
+    """The backbone's adapter; with ``--preset``, a DA3 adapter that builds checkpoints of that preset."""
+    from ..adapters import get_adapter
+
+    try:
+        return get_adapter(args.backbone, preset=args.preset)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def teacher_for(adapter: object, weights: str | None, artifact: str | None) -> tuple[object, dict]:
+    """The model to work on and its record: --weights, else the teacher an artifact was distilled from, else the
+    backbone's shipped trained teacher (or its tiny random configuration)."""
+    from ..teachers.source import resolve_teacher
+
+    record = None
+    if artifact is not None and weights is None:
+        from ..export import read_artifact
+
+        record = read_artifact(artifact).summary.get("teacher")
+    return resolve_teacher(adapter, weights, record=record)
+
+
+def samples_for_args(args: argparse.Namespace, adapter: object, teacher: dict) -> list[dict]:
+    """``args.samples`` samples of ``args.views`` views: from --data, else held-out synthetic scenes."""
+    if args.data:
+        from ..data.folders import ImageSequences
+
+        dataset = ImageSequences(args.data, args.views, seed=args.seed, preprocess=adapter.preprocess)
+        if len(dataset) < args.samples:
+            print(f"primeify: note: {args.data} gives {len(dataset)} samples of {args.views} views; using those",
+                  file=sys.stderr)
+    else:
+        from ..data.synthetic import SyntheticScenes
+
+        p = adapter.patch_size
+        default = teacher.get("resolution") or (4 * p, 4 * p)  # a trained teacher's own, else 4 x 4 patches
+        size = (args.height or default[0], args.width or default[1])
+        dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
+    return [dataset[i] for i in range(min(args.samples, len(dataset)))]
+
+
+def with_matching_truth(sample: dict) -> dict:
+    """Ground truth is used only where it is at the resolution the model sees (preprocessing may crop)."""
+    depth = sample.get("depth")
+    if depth is not None and tuple(depth.shape[-2:]) != tuple(sample["images"].shape[-2:]):
+        return {"images": sample["images"]}
+    return sample
+
+
+def preset_argument(parser: argparse.ArgumentParser) -> None:
+    """--preset, for a DA3 --weights file that does not name its preset (no config.json beside it)."""
+    from ..adapters.da3 import GLOBAL_PRESETS
+
+    parser.add_argument("--preset", choices=GLOBAL_PRESETS, metavar="NAME",
+                        help=f"Depth Anything 3 preset of a --weights file without config.json: {', '.join(GLOBAL_PRESETS)}")
+
+
+def run_arguments(parser: argparse.ArgumentParser, result: str, printed: str, overrides: str) -> None:
+    """--out, --resume | --overwrite, --json and key=value overrides of a long run (convert, teacher train)."""
+    parser.add_argument("--out", required=True, help=f"output folder for checkpoints, log and {result}")
+    resume = parser.add_mutually_exclusive_group()
+    resume.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    resume.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    parser.add_argument("--json", action="store_true", help=f"print {printed} as JSON")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help=overrides)
