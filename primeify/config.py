@@ -9,11 +9,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS"]
+__all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CHOICES", "BOUNDS"]
 
 SALIENCY_UNITS = ("absolute", "relative")
-_CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
-            "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear")}
+# The allowed values of PrimeConfig's fields, in one place: the recipes' `surgery` section is derived from them.
+CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
+           "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear")}
+BOUNDS = {"router_hidden": (1, None), "surrogate_hidden": (1, None), "dropout": (0.0, 0.99), "min_tokens": (0, None),
+          "soft_temperature": (1e-6, None), "seed": (0, None)}  # (minimum, maximum), inclusive
 
 
 def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "absolute") -> None:
@@ -77,19 +80,14 @@ class PrimeConfig:
     seed: int = 67
 
     def __post_init__(self) -> None:
-        for name, allowed in _CHOICES.items():
+        for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}")
         check_thresholds(self.tau_low, self.tau_high, self.saliency)
-        for name in ("router_hidden", "surrogate_hidden"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.min_tokens < 0:
-            raise ValueError(f"min_tokens must be >= 0, got {self.min_tokens}")
-        if self.soft_temperature <= 0:
-            raise ValueError(f"soft_temperature must be > 0, got {self.soft_temperature}")
+        for name, (low, high) in BOUNDS.items():
+            value = getattr(self, name)
+            if value < low or (high is not None and value > high):
+                raise ValueError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
         if isinstance(self.targets, str):
             self.targets = [self.targets]
 

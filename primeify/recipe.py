@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from .config import BOUNDS, CHOICES, PrimeConfig
 from .errors import PrimeifyError
 
 __all__ = ["RecipeError", "Field", "SCHEMA_VERSION", "load_recipe", "validate_recipe", "validate_schema", "list_recipes",
@@ -58,25 +59,35 @@ def _stage(epochs: int, lr: float) -> dict[str, Field]:
     }
 
 
+# The recipe's own defaults where they differ from PrimeConfig's (which `wrap` uses as they are): a recipe
+# converts a real model, where exact attention is cheaper than routing below about 1024 tokens (`primeify bench
+# layer` measures it), and relative thresholds hold across sequence lengths (README, "Routing across lengths").
+RECIPE_SURGERY_DEFAULTS = {"min_tokens": 1024, "saliency": "relative"}
+_SURGERY_KEYS = ("router_hidden", "surrogate_hidden", "dropout", "targets", "min_tokens", "saliency", "routing", "query",
+                 "context", "residual", "surrogate")
+
+
+def surgery_schema() -> dict[str, Field]:
+    """The recipe's ``surgery`` section: PrimeConfig's fields, with their types, choices and bounds."""
+    base = PrimeConfig()
+    out: dict[str, Field] = {}
+    for name in _SURGERY_KEYS:
+        default = RECIPE_SURGERY_DEFAULTS.get(name, getattr(base, name))
+        if name == "targets":
+            out[name] = Field(list, None, nullable=True)
+        elif isinstance(default, bool):
+            out[name] = Field(bool, default)
+        else:
+            low, high = BOUNDS.get(name, (None, None))
+            out[name] = Field(type(default), default, choices=CHOICES.get(name), minimum=low, maximum=high)
+    return out
+
+
 # The schema: sections of fields (nested dicts are sections).
 SCHEMA: dict[str, Any] = {
     "version": Field(int, SCHEMA_VERSION, choices=(SCHEMA_VERSION,)),
     "backbone": Field(str, None),
-    "surgery": {
-        "router_hidden": Field(int, 64, minimum=1),
-        "surrogate_hidden": Field(int, 64, minimum=1),
-        "dropout": Field(float, 0.1, minimum=0.0, maximum=0.99),
-        "targets": Field(list, None, nullable=True),
-        "min_tokens": Field(int, 1024, minimum=0),
-        # the thresholds' units (PrimeConfig): relative ones hold across sequence lengths, absolute ones do not
-        "saliency": Field(str, "relative", choices=("absolute", "relative")),
-        # The paper's ablations (PrimeConfig documents each): the defaults are the method itself.
-        "routing": Field(str, "three", choices=("three", "binary")),
-        "query": Field(str, "pooled", choices=("pooled", "mean")),
-        "context": Field(str, "routed", choices=("routed", "mean")),
-        "residual": Field(bool, True),
-        "surrogate": Field(str, "mlp", choices=("mlp", "linear")),
-    },
+    "surgery": surgery_schema(),
     "data": {
         "source": Field(str, "synthetic", choices=("synthetic", "folder")),
         "path": Field(str, None, nullable=True),
@@ -90,7 +101,7 @@ SCHEMA: dict[str, Any] = {
         "batch_size": Field(int, 1, minimum=1),
     },
     "distill": {
-        "seed": Field(int, 67),
+        "seed": Field(int, PrimeConfig.seed),  # of the routers' initialisation and of the training
         # fp16 would need a loss scaler stepping the optimizer; bf16 needs none (and is what GPUs train in)
         "mixed_precision": Field(str, "auto", choices=("auto", "no", "bf16")),
         "checkpoint_every": Field(int, 50, minimum=1),
@@ -111,8 +122,8 @@ SCHEMA: dict[str, Any] = {
     },
     "export": {
         "thresholds": Field(str, "calibrate", choices=("fixed", "calibrate")),
-        "tau_low": Field(float, 0.01, minimum=0.0),
-        "tau_high": Field(float, 0.2, minimum=0.0),
+        "tau_low": Field(float, PrimeConfig.tau_low, minimum=0.0),
+        "tau_high": Field(float, PrimeConfig.tau_high, minimum=0.0),
         "exact_fraction": Field(float, 0.08, minimum=0.0, maximum=1.0),
         "mean_fraction": Field(float, 0.5, minimum=0.0, maximum=1.0),
         # fidelity floors against the teacher, checked on the held-out samples after stage 2 (primeify calibrate)

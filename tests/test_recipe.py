@@ -77,3 +77,20 @@ def test_fixed_relative_thresholds_must_be_above_uniform_and_absolute_ones_at_mo
     assert load_recipe("vggt", ["export.thresholds=fixed", "surgery.saliency=absolute"])["export"]["tau_high"] == 0.2
     with pytest.raises(RecipeError, match="above 1, the largest absolute saliency"):
         load_recipe("vggt", ["surgery.saliency=absolute", "export.tau_high=3"])
+
+
+def test_the_surgery_section_is_primeconfig_with_the_recipe_defaults_stated_once():
+    from dataclasses import fields
+
+    from primeify.config import CHOICES, PrimeConfig
+    from primeify.recipe import RECIPE_SURGERY_DEFAULTS, SCHEMA
+
+    base = PrimeConfig()
+    names = {f.name for f in fields(PrimeConfig)}
+    for key, field in SCHEMA["surgery"].items():
+        assert key in names, key
+        assert field.default == RECIPE_SURGERY_DEFAULTS.get(key, getattr(base, key)), key
+        if key in CHOICES and not isinstance(field.default, bool):
+            assert field.choices == CHOICES[key], key
+    recipe = load_recipe("vggt", ["surgery.query=mean", "surgery.min_tokens=0"], backbone="vggt")
+    assert PrimeConfig.from_any(recipe["surgery"]).query == "mean"  # a recipe's surgery section is a PrimeConfig
