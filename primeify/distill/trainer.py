@@ -24,7 +24,7 @@ float rounding of the gradient all-reduce).
 from __future__ import annotations
 
 import contextlib
-import math
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,9 +47,10 @@ from .checkpoint import (
     set_rng_state,
     truncate_jsonl,
 )
+from .schedule import warmup_cosine
 from .stage1 import Stage1Policy
 
-__all__ = ["Distiller", "StageSummary", "STAGES"]
+__all__ = ["Distiller", "StageSummary", "ResumePoint", "STAGES"]
 
 STAGES = ("stage1", "stage2")
 
@@ -60,6 +61,34 @@ class StageSummary:
     steps: int
     losses: dict[str, float] = field(default_factory=dict)  # mean of the stage's last 10 steps
     seconds: float = 0.0
+
+
+@dataclass
+class ResumePoint:
+    """Where a checkpoint left the run: its ``trainer_state.json`` (the tensors are saved beside it)."""
+
+    stage: str
+    stage_step: int  # optimizer steps done in ``stage`` (0: at its start)
+    global_step: int
+    history: list[dict[str, float]]  # loss terms of the stage's last steps, for its summary
+    seconds: float
+    scheduler: dict[str, Any] | None
+    done: list[dict[str, Any]]  # the finished stages' summaries
+    thresholds: dict[str, list[float]]  # each layer's (tau_low, tau_high) at the checkpoint
+
+
+@dataclass
+class _StageRun:
+    """What one stage trains with."""
+
+    stage: str
+    layers: dict[str, PrimeAttention]
+    params: list[nn.Parameter]
+    saved: dict[str, Tensor]  # what its checkpoints hold: every distilled weight
+    total: int
+    optimizer: torch.optim.Optimizer
+    schedule: torch.optim.lr_scheduler.LambdaLR
+    model: nn.Module  # prepared by accelerate
 
 
 def _normalised_mse(student: Tensor, teacher: Tensor) -> Tensor:
@@ -131,13 +160,14 @@ class Distiller:
                 layer.dropout_seeds = None
 
     # -- the two losses ----------------------------------------------------------------------------
-    def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, float]]:
+    # Each returns the loss and its terms, detached but still tensors: read (a device sync) once per step, when logged.
+    def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         self.forward_fn(model, images)
         router = torch.stack([layer.policy.losses["router"] for layer in layers.values()]).mean()
         latent = torch.stack([layer.policy.losses["latent"] for layer in layers.values()]).mean()
-        return router + latent, {"router": float(router.detach()), "latent": float(latent.detach())}
+        return router + latent, {"router": router.detach(), "latent": latent.detach()}
 
-    def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, float]]:
+    def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         target = self.cfg["stage2"]["target"]
         captured: dict[str, list[Tensor]] = {path: [] for path in layers}
         hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured[p].append(out)) for path, layer in layers.items()]
@@ -158,7 +188,7 @@ class Distiller:
             # each layer ran once in the teacher pass, then once in the student pass
             terms["layers"] = torch.stack([_normalised_mse(outs[1], outs[0]) for outs in captured.values()]).mean()
         loss = sum(terms.values())
-        return loss, {k: float(v.detach()) for k, v in terms.items()}
+        return loss, {k: v.detach() for k, v in terms.items()}
 
     def _stage2_modes(self, layers: dict[str, PrimeAttention]) -> tuple[str, ...]:
         """The soft mixture: binary routing mixes mean and exact; else the recipe's mix."""
@@ -207,35 +237,36 @@ class Distiller:
         every layer's thresholds, so a resumed run continues with the ones it had.
         """
         was_training = self.raw_model.training
-        state = self._resume_state(resume)
-        if state:
-            self._load_weights(state["_loaded"]["weights"])
-            for path, (low, high) in state.get("thresholds", {}).items():  # as they were when it was saved
-                layer = prime_layers(self.raw_model)[path]
-                layer.config.tau_low, layer.config.tau_high = low, high
-        summaries = [StageSummary(**s) for s in state.get("done", [])]
+        point, loaded = self._restore(resume)
+        summaries = [StageSummary(**s) for s in point.done] if point else []
         for stage in STAGES[len(summaries):]:
-            inside = state.get("stage") == stage and state.get("stage_step", 0) > 0
-            if before_stage is not None and not inside:
+            here = point if point is not None and point.stage == stage else None
+            if before_stage is not None and not (here is not None and here.stage_step > 0):
                 before_stage(stage)
             if not self._trainable(stage, prime_layers(self.raw_model)):  # e.g. stage 2 of a parameter-free surrogate
                 summaries.append(StageSummary(stage, 0))
                 continue
-            summaries.append(self._run_stage(stage, state if state.get("stage") == stage else {}, summaries))
+            summaries.append(self._run_stage(stage, here, loaded if here is not None else None, summaries))
         self.accelerator.wait_for_everyone()
         set_policy(self.raw_model, "exact")
         self.raw_model.train(was_training)  # the stages put routers and surrogates in train mode (dropout)
         return summaries
 
-    def _resume_state(self, resume: str | Path | None) -> dict[str, Any]:
+    def _restore(self, resume: str | Path | None) -> tuple[ResumePoint | None, dict[str, Any] | None]:
+        """The checkpoint's resume point and its tensors (weights, optimizer, RNG); the weights and thresholds
+        are put back into the model here."""
         if resume is None:
-            return {}
+            return None, None
         path = latest_checkpoint(self.out_dir) if str(resume) == "latest" else Path(resume)
         if path is None:
             raise FileNotFoundError(f"--resume latest: no complete checkpoint in {self.out_dir}")
         loaded = load_checkpoint(path, self.accelerator.process_index)
-        loaded["trainer_state"]["_loaded"] = loaded
-        return loaded["trainer_state"]
+        point = ResumePoint(**loaded["trainer_state"])
+        self._load_weights(loaded["weights"])
+        layers = prime_layers(self.raw_model)
+        for path_, (low, high) in point.thresholds.items():  # as they were when it was saved
+            layers[path_].config.tau_low, layers[path_].config.tau_high = low, high
+        return point, loaded
 
     def _load_weights(self, weights: dict[str, Tensor]) -> None:
         params = dict(self.raw_model.named_parameters())
@@ -246,11 +277,13 @@ class Distiller:
             for name, value in weights.items():
                 params[name].copy_(value)
 
-    def _run_stage(self, stage: str, state: dict[str, Any], done: list[StageSummary]) -> StageSummary:
-        from ..progress import Progress
+    def _set_up(self, stage: str) -> _StageRun:
+        """Trainable parameters, optimizer, schedule and the prepared model of ``stage``.
 
-        acc, cfg = self.accelerator, self.cfg[stage]
-        layers = prime_layers(self.raw_model)
+        The model is prepared per stage: the parameters that train differ between the stages, and DDP
+        registers its gradient hooks for those that require gradients when it wraps the model.
+        """
+        cfg, layers = self.cfg[stage], prime_layers(self.raw_model)
         for p in self.raw_model.parameters():
             p.requires_grad_(False)
         params = self._trainable(stage, layers)
@@ -261,72 +294,85 @@ class Distiller:
                  **self.projections()}
         total = self.stage_steps(stage)
         optimizer = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-        warmup = cfg["warmup_steps"]
-        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / max(1, warmup)) *
-                                                     0.5 * (1 + math.cos(math.pi * min(s, total) / max(1, total))))
-        model = acc.prepare(self.raw_model)
-        start, history, seconds = 0, [], 0.0
-        if state:  # resuming inside this stage (or at its start, after the previous one finished)
-            loaded = state["_loaded"]
-            if state["stage_step"]:
-                optimizer.load_state_dict(loaded["optimizer"])
-                schedule.load_state_dict(state["scheduler"])
-            if loaded["rng"] is not None:
-                set_rng_state(loaded["rng"])
-            start, history, seconds = state["stage_step"], state["history"], state["seconds"]
-            self._truncate_log(state["global_step"])
+        schedule = warmup_cosine(optimizer, cfg["warmup_steps"], total)
         if stage == "stage1":
             for layer in layers.values():  # one policy per layer: each keeps its layer's losses
                 layer.policy = Stage1Policy(cfg["peak_weight"], cfg["cos_weight"])
-        loss_fn = self._stage1_loss if stage == "stage1" else self._stage2_loss
         # The base model runs in eval mode (the teacher must not drop out); only the new modules train.
         self.raw_model.eval()
         for layer in layers.values():
             layer.router.train(), layer.surrogate.train()
+        return _StageRun(stage, layers, params, saved, total, optimizer, schedule, self.accelerator.prepare(self.raw_model))
+
+    def _run_stage(self, stage: str, point: ResumePoint | None, loaded: dict[str, Any] | None,
+                   done: list[StageSummary]) -> StageSummary:
+        from ..progress import Progress
+
+        run, acc = self._set_up(stage), self.accelerator
+        start, history, seconds = 0, [], 0.0
+        if point is not None:  # resuming inside this stage (or at its start, after the previous one finished)
+            if point.stage_step:
+                run.optimizer.load_state_dict(loaded["optimizer"])
+                run.schedule.load_state_dict(point.scheduler)
+            if loaded["rng"] is not None:
+                set_rng_state(loaded["rng"])
+            start, history, seconds = point.stage_step, point.history, point.seconds
+            self._truncate_log(point.global_step)
         offset = self._stage_offset(stage)
         began = time.perf_counter() - seconds
-        bar = Progress(total, start, stage, disable=not acc.is_main_process)
-        for step in range(start, total):
-            terms_sum: dict[str, float] = {}
-            for micro in range(cfg["grad_accum"]):
-                index = step * cfg["grad_accum"] + micro  # of the micro-batch in the stage
-                indices = self._indices(stage, index)
-                images = torch.stack([self.dataset[i]["images"] for i in indices]).to(acc.device)
-                sync = micro == cfg["grad_accum"] - 1
-                with (contextlib.nullcontext() if sync else acc.no_sync(model)), acc.autocast(), \
-                        self._sample_dropout(layers, stage, index, indices):
-                    loss, terms = loss_fn(model, layers, images)
-                    acc.backward(loss / cfg["grad_accum"])
-                for k, v in terms.items():
-                    terms_sum[k] = terms_sum.get(k, 0.0) + v / cfg["grad_accum"]
-            if cfg["max_grad_norm"]:
-                acc.clip_grad_norm_(params, cfg["max_grad_norm"])
-            optimizer.step()
-            schedule.step()
-            optimizer.zero_grad(set_to_none=True)
-            if acc.num_processes > 1:  # log the loss of the whole batch, not of this process's part
-                mean = acc.reduce(torch.tensor(list(terms_sum.values()), device=acc.device), "mean")
-                terms_sum = dict(zip(terms_sum, mean.tolist()))
-            history = [*history[-9:], terms_sum]  # the last 10 steps, for the summary
+        bar = Progress(run.total, start, stage, disable=not acc.is_main_process)
+        for step in range(start, run.total):
+            terms = self._train_step(run, step)
+            history = [*history[-9:], terms]  # the last 10 steps, for the summary
             global_step = offset + step + 1
             bar.update(1)
-            bar.set_postfix({k: f"{v:.4f}" for k, v in terms_sum.items()})
+            bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items()})
             if acc.is_main_process and global_step % self.cfg["log_every"] == 0:
-                append_jsonl(self.log_file, {"stage": stage, "step": step + 1, "global_step": global_step, "lr": schedule.get_last_lr()[0],
-                           "time": time.perf_counter() - began, **terms_sum})
-            if global_step % self.cfg["checkpoint_every"] == 0 or step + 1 == total:
-                summary = _summarise(stage, step + 1, history, time.perf_counter() - began)
-                state = {"stage": stage, "stage_step": step + 1, "global_step": global_step, "history": history,
-                         "seconds": summary.seconds, "scheduler": schedule.state_dict(),
-                         "done": [vars(d) for d in done],
-                         "thresholds": {p: [la.config.tau_low, la.config.tau_high] for p, la in layers.items()}}
-                if step + 1 == total:  # a finished stage resumes at the start of the next one
-                    state.update(stage=_next_stage(stage), stage_step=0, history=[], seconds=0.0,
-                                 done=[*state["done"], vars(summary)])
-                checkpoint_all_processes(acc, self.out_dir, global_step, weights=saved,
-                                         optimizer=optimizer, trainer_state=state, keep=self.cfg["keep_checkpoints"])
+                append_jsonl(self.log_file, {"stage": stage, "step": step + 1, "global_step": global_step,
+                                             "lr": run.schedule.get_last_lr()[0], "time": time.perf_counter() - began,
+                                             **terms})
+            if global_step % self.cfg["checkpoint_every"] == 0 or step + 1 == run.total:
+                self._checkpoint(run, step + 1, global_step, history, time.perf_counter() - began, done)
         bar.close()
-        return _summarise(stage, total, history, time.perf_counter() - began)
+        return _summarise(stage, run.total, history, time.perf_counter() - began)
+
+    def _train_step(self, run: _StageRun, step: int) -> dict[str, float]:
+        """One optimizer step over ``grad_accum`` micro-batches; the batch's loss terms (over all processes)."""
+        acc, cfg = self.accelerator, self.cfg[run.stage]
+        loss_fn = self._stage1_loss if run.stage == "stage1" else self._stage2_loss
+        sums: dict[str, Tensor] = {}
+        for micro in range(cfg["grad_accum"]):
+            index = step * cfg["grad_accum"] + micro  # of the micro-batch in the stage
+            indices = self._indices(run.stage, index)
+            images = torch.stack([self.dataset[i]["images"] for i in indices]).to(acc.device)
+            sync = micro == cfg["grad_accum"] - 1
+            with (contextlib.nullcontext() if sync else acc.no_sync(run.model)), acc.autocast(), \
+                    self._sample_dropout(run.layers, run.stage, index, indices):
+                loss, terms = loss_fn(run.model, run.layers, images)
+                acc.backward(loss / cfg["grad_accum"])
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v.float() / cfg["grad_accum"]
+        if cfg["max_grad_norm"]:
+            acc.clip_grad_norm_(run.params, cfg["max_grad_norm"])
+        run.optimizer.step()
+        run.schedule.step()
+        run.optimizer.zero_grad(set_to_none=True)
+        values = torch.stack(list(sums.values()))
+        if acc.num_processes > 1:  # the loss of the whole batch, not of this process's part
+            values = acc.reduce(values, "mean")
+        return dict(zip(sums, values.tolist()))  # the step's one device sync
+
+    def _checkpoint(self, run: _StageRun, stage_step: int, global_step: int, history: list[dict[str, float]],
+                    seconds: float, done: list[StageSummary]) -> None:
+        point = ResumePoint(run.stage, stage_step, global_step, history, seconds, run.schedule.state_dict(),
+                            [vars(d) for d in done],
+                            {p: [la.config.tau_low, la.config.tau_high] for p, la in run.layers.items()})
+        if stage_step == run.total:  # a finished stage resumes at the start of the next one
+            summary = _summarise(run.stage, stage_step, history, seconds)
+            point = dataclasses.replace(point, stage=_next_stage(run.stage), stage_step=0, history=[], seconds=0.0,
+                                        done=[*point.done, vars(summary)])
+        checkpoint_all_processes(self.accelerator, self.out_dir, global_step, weights=run.saved, optimizer=run.optimizer,
+                                 trainer_state=dataclasses.asdict(point), keep=self.cfg["keep_checkpoints"])
 
     def _stage_offset(self, stage: str) -> int:
         return sum(self.stage_steps(s) for s in STAGES[:STAGES.index(stage)])

@@ -10,7 +10,6 @@ distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per l
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +28,7 @@ from ..distill.checkpoint import (
     set_rng_state,
     truncate_jsonl,
 )
+from ..distill.schedule import warmup_cosine
 from .losses import pi3_loss, vggt_loss
 
 __all__ = ["TeacherTrainer", "views_for_step", "training_batch"]
@@ -75,12 +75,6 @@ class TeacherTrainer:
         self.loss_fn = _LOSSES[cfg["backbone"]]
         self.log_file = self.out_dir / "log.jsonl"
 
-    def _schedule(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
-        t = self.cfg["train"]
-        total, warmup = t["steps"], t["warmup_steps"]
-        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / max(1, warmup)) *
-                                                 0.5 * (1 + math.cos(math.pi * min(s, total) / max(1, total))))
-
     def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
         """Train to ``train.steps`` (from the latest checkpoint when ``resume``); returns a summary."""
         from ..progress import Progress
@@ -88,7 +82,7 @@ class TeacherTrainer:
         acc, t = self.accelerator, self.cfg["train"]
         params = list(self.raw_model.parameters())
         optimizer = torch.optim.AdamW(params, lr=t["lr"], weight_decay=t["weight_decay"])
-        schedule = self._schedule(optimizer)
+        schedule = warmup_cosine(optimizer, t["warmup_steps"], t["steps"])
         start, history, seconds, skipped = 0, [], 0.0, 0
         if resume:
             path = latest_checkpoint(self.out_dir)
