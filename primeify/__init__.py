@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from .attention import PrimeAttention
 from .config import PrimeConfig
+from .distill import Distiller
 from .errors import (
     AlreadyWrappedError,
     ArtifactError,
@@ -26,13 +27,12 @@ from .errors import (
     UnsupportedModuleError,
     WeightsError,
 )
-from .distill import Distiller
 from .export import load, save
+from .inspection import format_inspection, inspect
 from .policy import POLICY_NAMES
 from .recipe import RecipeError
 from .router import HeadRouter
 from .spec import AttentionSpec
-from .inspection import format_inspection, inspect
 from .surgery import (
     apply_thresholds,
     format_routing_report,

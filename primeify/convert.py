@@ -20,11 +20,11 @@ from torch import nn
 from torch.utils.data import Dataset, Subset
 
 from . import export
-from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
-from .runs import RUN_RECORD, RunFolder, changed_keys, refuse_changes
 from .calibrate import calibrate_thresholds, choose, explore
 from .compare import add_counts, output_errors, run_under
 from .policy import MODE_NAMES
+from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
+from .runs import RUN_RECORD, RunFolder, changed_keys, refuse_changes
 from .surgery import apply_thresholds, prime_layers, set_policy, wrap
 from .teachers.source import resolve_teacher
 
@@ -258,6 +258,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines.append(f"  routing on {summary['held_out_samples']} held-out samples: {mix}; "
                      f"relative output error {held['relative_output_error']:.4f}")
     if summary["skipped_images"]:
-        lines.append(f"  skipped {len(summary['skipped_images'])} unreadable or unusable images (see the warnings and summary.json)")
+        lines.append(f"  skipped {len(summary['skipped_images'])} unreadable or unusable images (see the warnings and "
+                     "summary.json)")
     lines.append(f"  {summary['train_samples']} training samples, {summary['seconds']:.1f} s")
     return "\n".join(lines)

@@ -69,7 +69,8 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         tensors[key] = value.detach().to("cpu").contiguous()
     thresholds = {}
     for p, layer in layers.items():
-        policy = layer.policy if isinstance(layer.policy, RoutedPolicy) else RoutedPolicy(layer.config.tau_low, layer.config.tau_high)
+        policy = (layer.policy if isinstance(layer.policy, RoutedPolicy)
+                  else RoutedPolicy(layer.config.tau_low, layer.config.tau_high))
         thresholds[p] = {"tau_low": policy.tau_low, "tau_high": policy.tau_high}
     from . import __version__
 
@@ -128,7 +129,8 @@ class Artifact:
         if list(layers) != self.targets:
             missing = sorted(set(self.targets) - set(layers))
             extra = sorted(set(layers) - set(self.targets))
-            raise ArtifactError(f"{self.path} targets do not match the model: in the artifact only {missing[:5]}, in the model only {extra[:5]}")
+            raise ArtifactError(f"{self.path} targets do not match the model: in the artifact only {missing[:5]}, "
+                                f"in the model only {extra[:5]}")
         expected = {f"{p}.{n}": t.shape for p, layer in layers.items() for n, t in layer.prime_parameters().items()}
         base = _base_parameters(layers)
         expected.update({k: base[k].shape for k in self.tuned_base if k in base})
@@ -165,7 +167,8 @@ def read_artifact(path: str | Path) -> Artifact:
     config_file, weights_file = folder / CONFIG_NAME, folder / WEIGHTS_NAME
     for f in (config_file, weights_file):
         if not f.is_file():
-            raise ArtifactError(f"{folder} is not a primeify artifact: {f.name} is missing (write one with primeify.save or primeify convert)")
+            raise ArtifactError(f"{folder} is not a primeify artifact: {f.name} is missing (write one with primeify.save "
+                                "or primeify convert)")
     try:
         meta = json.loads(config_file.read_text())
         version = meta["format_version"]

@@ -107,7 +107,8 @@ SCHEMA: dict[str, Any] = {
         "checkpoint_every": Field(int, 50, minimum=1),
         "keep_checkpoints": Field(int, 2, minimum=1),
         "log_every": Field(int, 1, minimum=1),
-        "stage1": {**_stage(10, 1e-3), "peak_weight": Field(float, 1.0, minimum=0.0), "cos_weight": Field(float, 1.0, minimum=0.0)},
+        "stage1": {**_stage(10, 1e-3), "peak_weight": Field(float, 1.0, minimum=0.0),
+                   "cos_weight": Field(float, 1.0, minimum=0.0)},
         "stage2": {
             **_stage(1, 1e-4),
             "temperature": Field(float, 0.5, minimum=1e-6),

@@ -108,7 +108,8 @@ class AttentionSpec:
         call.update(zip(self.arg_names, rest))
         for name, value in kwargs.items():
             if name not in call:
-                raise TypeError(f"attention forward got an unexpected keyword argument {name!r}; takes (x, {', '.join(self.arg_names)})")
+                raise TypeError(f"attention forward got an unexpected keyword argument {name!r}; "
+                                f"takes (x, {', '.join(self.arg_names)})")
             if name in self.arg_names[: len(rest)]:
                 raise TypeError(f"attention forward got multiple values for argument {name!r}")
             call[name] = value

@@ -22,7 +22,8 @@ from .config import PrimeConfig
 from .errors import AlreadyWrappedError, NotWrappedError
 from .policy import MODE_NAMES, make_policy
 
-__all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts", "format_routing_report",
+__all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
+           "format_routing_report",
            "prime_layers", "min_tokens_set_to"]
 
 

@@ -1,12 +1,11 @@
 import pytest
 import torch
+from helpers import randomize_, ref_exact_head, ref_qkv, ref_router_head, ref_surrogate_head
 from torch.testing import assert_close
 
 from primeify import AttentionSpec, NonFiniteInputError, PrimeAttention
 from primeify.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy
 from primeify.reference import ReferenceAttention, grid_positions
-
-from helpers import randomize_, ref_exact_head, ref_qkv, ref_router_head, ref_surrogate_head
 
 
 def make_layer(dim=32, heads=4, qk_norm=True, rope=True, seed=0, dtype=torch.float32):
@@ -42,7 +41,8 @@ def reference_routed_output(base, prime, x, pos, policy):
     modes = torch.zeros(B, H, dtype=torch.long)
     router = prime.router
     for b in range(B):
-        rs = [ref_router_head(q[b, h], k[b, h], router.gate_tanh[h], router.gate_sigmoid[h], router.gate_out[h]) for h in range(H)]
+        rs = [ref_router_head(q[b, h], k[b, h], router.gate_tanh[h], router.gate_sigmoid[h], router.gate_out[h])
+              for h in range(H)]
         modes[b] = policy.assign(torch.stack([s for _, s in rs])[None])[0]
         for h in range(H):
             if modes[b, h] == EXACT:

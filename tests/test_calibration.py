@@ -2,11 +2,10 @@
 
 import pytest
 import torch
+from helpers import GLOBAL_TARGETS, TinyAlternating
 
 import primeify
 from primeify.calibrate import calibrate_thresholds
-
-from helpers import GLOBAL_TARGETS, TinyAlternating
 
 
 def test_calibration_quantiles_are_of_saliencies_on_the_teachers_hidden_states():

@@ -3,13 +3,12 @@ import os
 
 import pytest
 import torch
+from helpers import GLOBAL_TARGETS, TinyAlternating, randomize_
 from torch.testing import assert_close
 
 import primeify
 from primeify import ArtifactError
 from primeify.export import CONFIG_NAME, WEIGHTS_NAME
-
-from helpers import GLOBAL_TARGETS, TinyAlternating, randomize_
 
 CONFIG = {"targets": GLOBAL_TARGETS, "tau_low": 0.02, "tau_high": 0.1}
 

@@ -43,7 +43,8 @@ def assert_same_artifact(out: Path, reference: Path) -> None:
     assert got.keys() == want.keys()
     for key in want:
         assert_close(got[key], want[key], atol=0, rtol=0, msg=key)
-    assert (out / CONFIG_NAME).read_text() != "" and not list(out.glob(".*.tmp")) and not list(out.glob("." + WEIGHTS_NAME + ".*"))
+    assert (out / CONFIG_NAME).read_text() != ""
+    assert not list(out.glob(".*.tmp")) and not list(out.glob("." + WEIGHTS_NAME + ".*"))  # no leftovers
 
 
 def finish(out: Path) -> None:

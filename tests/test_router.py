@@ -1,9 +1,8 @@
 import torch
+from helpers import randomize_, ref_router_head
 from torch.testing import assert_close
 
 from primeify.router import HeadRouter
-
-from helpers import randomize_, ref_router_head
 
 
 def test_router_matches_per_head_float64_reference():

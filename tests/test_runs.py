@@ -1,7 +1,6 @@
 """Run folders through `primeify convert`: --resume keeps the saved recipe, --overwrite loses nothing,
 a failed run can be retried, and a recipe cannot contradict --backbone."""
 
-import json
 import shutil
 
 import pytest

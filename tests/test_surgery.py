@@ -1,10 +1,10 @@
 import pytest
 import torch
+from helpers import GLOBAL_TARGETS, TinyAlternating
 from torch import nn
 from torch.testing import assert_close
 
 import primeify
-from primeify.adapters import get_adapter
 from primeify import (
     AlreadyWrappedError,
     BackboneMismatchError,
@@ -13,8 +13,7 @@ from primeify import (
     TargetNotFoundError,
     UnsupportedModuleError,
 )
-
-from helpers import GLOBAL_TARGETS, TinyAlternating
+from primeify.adapters import get_adapter
 
 
 def tiny(seed=0, **kw):

@@ -1,9 +1,8 @@
 import torch
+from helpers import randomize_, ref_surrogate_head
 from torch.testing import assert_close
 
 from primeify.surrogate import SurrogateAttention
-
-from helpers import randomize_, ref_surrogate_head
 
 
 def test_surrogate_matches_per_head_float64_reference():

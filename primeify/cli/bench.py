@@ -117,7 +117,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--frames", type=ints, default=[2, 4, 8], help="comma-separated frame counts")
     bench.add_argument("--height", type=int)
     bench.add_argument("--width", type=int)
-    bench.add_argument("--min-tokens", type=min_tokens_arg, default="auto", help="exact attention below this many tokens per layer; auto: "
+    bench.add_argument("--min-tokens", type=min_tokens_arg, default="auto",
+                       help="exact attention below this many tokens per layer; auto: "
                        "calibrate it here (a row where routing is slower is re-timed with exact attention)")
     bench.add_argument("--warmup", type=int, default=3)
     bench.add_argument("--repeats", type=int, default=5)

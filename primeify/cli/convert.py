@@ -32,7 +32,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     convert.add_argument("--weights", help="local checkpoint file or folder of the upstream model, or a teacher folder "
                          "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
     convert.add_argument("--data", help="folder of images, or of scene folders of images")
-    convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without weights and data)")
+    convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without "
+                         "weights and data)")
     preset_argument(convert)
     run_arguments(convert, "the artifact", "the summary", "recipe overrides, e.g. distill.stage1.lr=3e-4")
     convert.set_defaults(func=run)

@@ -83,7 +83,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
                           "teacher against trivial baselines, default 4,8,16)")
     evaluate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
     evaluate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's, else 4 patches)")
-    evaluate.add_argument("--align", choices=["frame", "sequence"], default="frame", help="median depth scale per frame or sequence")
+    evaluate.add_argument("--align", choices=["frame", "sequence"], default="frame",
+                          help="median depth scale per frame or sequence")
     evaluate.add_argument("--icp", type=int, default=0, help="ICP iterations refining the point-cloud alignment")
     evaluate.add_argument("--seed", type=int, default=1234, help="of the sampled scenes (not the training ones)")
     evaluate.add_argument("--device", default="cpu")

@@ -161,13 +161,15 @@ class Distiller:
 
     # -- the two losses ----------------------------------------------------------------------------
     # Each returns the loss and its terms, detached but still tensors: read (a device sync) once per step, when logged.
-    def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention],
+                     images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         self.forward_fn(model, images)
         router = torch.stack([layer.policy.losses["router"] for layer in layers.values()]).mean()
         latent = torch.stack([layer.policy.losses["latent"] for layer in layers.values()]).mean()
         return router + latent, {"router": router.detach(), "latent": latent.detach()}
 
-    def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention], images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention],
+                     images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         target = self.cfg["stage2"]["target"]
         captured: dict[str, list[Tensor]] = {path: [] for path in layers}
         hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured[p].append(out)) for path, layer in layers.items()]

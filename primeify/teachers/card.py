@@ -77,7 +77,8 @@ def read_card(folder: str | Path) -> dict[str, Any]:
         raise TeacherError(f"{path} is damaged ({exc}); restore it or retrain the teacher") from exc
     missing = [k for k in ("format", "backbone", "config", "weights") if not isinstance(card, dict) or k not in card]
     if missing or card.get("format") != FORMAT:
-        raise TeacherError(f"{path} is not a primeify teacher card (format {card.get('format') if isinstance(card, dict) else None!r}, "
+        found = card.get("format") if isinstance(card, dict) else None
+        raise TeacherError(f"{path} is not a primeify teacher card (format {found!r}, "
                            f"missing {', '.join(missing) or 'nothing'}); restore it or retrain the teacher")
     return card
 

@@ -13,6 +13,7 @@ from torch.testing import assert_close
 
 pytest.importorskip("depth_anything_3.cfg")
 
+from adapter_checks import assert_outputs_equal
 from depth_anything_3.cfg import create_object, load_config  # noqa: E402
 from depth_anything_3.model.dinov2.vision_transformer import vit_small  # noqa: E402
 from depth_anything_3.registry import MODEL_REGISTRY  # noqa: E402
@@ -25,8 +26,6 @@ from primeify.adapters.da3 import GLOBAL_PRESETS, LOCAL_ONLY_PRESETS  # noqa: E4
 from primeify.cli import main  # noqa: E402
 from primeify.twins import vggt as vggt_twin  # noqa: E402
 from primeify.twins import vggt_omega as omega_twin  # noqa: E402
-
-from adapter_checks import assert_outputs_equal
 
 ADAPTER = get_adapter("da3")
 SMALL_TARGETS = [f"backbone.pretrained.blocks.{i}.attn" for i in (5, 7, 9, 11)]

@@ -5,6 +5,7 @@ import types
 
 import pytest
 import torch
+from adapter_checks import assert_outputs_equal
 from safetensors.torch import save_file
 from torch import nn
 from torch.testing import assert_close
@@ -15,8 +16,6 @@ from primeify import BackboneMismatchError
 from primeify.adapters import detect_adapter, get_adapter
 from primeify.twins import vggt as vggt_twin
 from primeify.twins import vggt_omega as omega_twin
-
-from adapter_checks import assert_outputs_equal
 
 ADAPTER = get_adapter("pi3")
 TINY = dict(embed_dim=64, num_heads=4, dec_depth=4, enc_depth=1, head_depth=1, head_dim=64, head_heads=4)
@@ -119,7 +118,8 @@ def test_no_false_positives_between_pi3_and_vggt_like_models():
 
 def test_wrong_backbone_named_says_what_the_model_is_and_changes_nothing():
     vggt = vggt_twin.tiny(seed=0)
-    with pytest.raises(BackboneMismatchError, match=r"'pi3' was named.*VGGT with top-level children \[aggregator.*use backbone='vggt'"):
+    expected = r"'pi3' was named.*VGGT with top-level children \[aggregator.*use backbone='vggt'"
+    with pytest.raises(BackboneMismatchError, match=expected):
         primeify.wrap(vggt, "pi3")
     assert not primeify.prime_layers(vggt)
     with pytest.raises(BackboneMismatchError, match="looks like a pi3 model"):

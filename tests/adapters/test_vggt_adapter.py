@@ -4,6 +4,7 @@ from collections import Counter
 
 import pytest
 import torch
+from adapter_checks import assert_outputs_equal, max_difference
 from safetensors.torch import save_file
 from torch import nn
 
@@ -13,8 +14,6 @@ from primeify.adapters import detect_adapter, get_adapter
 from primeify.data.preprocess import resize
 from primeify.twins import vggt as twin
 from primeify.twins import vggt_omega as omega_twin
-
-from adapter_checks import assert_outputs_equal, max_difference
 
 adapter = get_adapter("vggt")
 TARGETS = ["aggregator.global_blocks.0.attn", "aggregator.global_blocks.1.attn"]

@@ -4,6 +4,7 @@ import sys
 
 import pytest
 import torch
+from adapter_checks import assert_outputs_equal, max_difference
 from safetensors.torch import save_file
 from torch import nn
 from torch.testing import assert_close
@@ -15,8 +16,6 @@ from primeify.adapters.vggt_omega import OmegaAttentionSpec
 from primeify.data.preprocess import center_crop, resize
 from primeify.twins import vggt as vggt_twin
 from primeify.twins import vggt_omega as twin
-
-from adapter_checks import assert_outputs_equal, max_difference
 
 adapter = get_adapter("vggt-omega")
 TARGETS = [f"aggregator.inter_frame_blocks.{i}.attn" for i in (0, 1, 3)]  # block 2 is register-only

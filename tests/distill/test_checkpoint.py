@@ -6,6 +6,7 @@ import os
 
 import pytest
 import torch
+from helpers import GLOBAL_TARGETS, TinyAlternating
 from torch.testing import assert_close
 
 import primeify
@@ -13,8 +14,6 @@ from primeify import CheckpointError
 from primeify.distill.checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint
 from primeify.distill.trainer import Distiller
 from primeify.recipe import validate_recipe
-
-from helpers import GLOBAL_TARGETS, TinyAlternating
 
 
 class Tokens(torch.utils.data.Dataset):

@@ -1,14 +1,13 @@
 """Proof that distillation learns: stage 1 on a planted teacher routes heads to their planted kind."""
 
 import torch
+from planted import FRAMES, PLANTED_MODES, SIDE, PlantedTeacher
 
 import primeify
 from primeify.data.synthetic import SyntheticScenes
 from primeify.distill.trainer import Distiller
 from primeify.policy import SURROGATE
 from primeify.recipe import validate_recipe
-
-from planted import FRAMES, PLANTED_MODES, SIDE, PlantedTeacher
 
 
 def per_head_errors(layer, x):
@@ -48,5 +47,6 @@ def test_stage1_routes_planted_heads_to_their_kind(tmp_path):
         assert accuracy >= 0.9, (modes.tolist(), layer.last_saliency.tolist())
         surrogate_err, mean_err = per_head_errors(layer, model.tokens(held_out))
     selective = [h for h, m in enumerate(PLANTED_MODES) if m == SURROGATE]
-    print("selective heads: surrogate error", surrogate_err[:, selective].mean().item(), "mean error", mean_err[:, selective].mean().item())
+    print("selective heads: surrogate error", surrogate_err[:, selective].mean().item(),
+          "mean error", mean_err[:, selective].mean().item())
     assert float(surrogate_err[:, selective].mean()) <= 0.5 * float(mean_err[:, selective].mean())

@@ -2,12 +2,11 @@
 
 import pytest
 import torch
+from helpers import GLOBAL_TARGETS, TinyAlternating
 
 import primeify
 from primeify.distill.trainer import Distiller
 from primeify.recipe import validate_recipe
-
-from helpers import GLOBAL_TARGETS, TinyAlternating
 
 
 def tokens_dataset(n=4):

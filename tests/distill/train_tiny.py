@@ -14,11 +14,11 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from helpers import GLOBAL_TARGETS, TinyAlternating  # noqa: E402
+
 import primeify  # noqa: E402
 from primeify.distill.trainer import Distiller  # noqa: E402
 from primeify.recipe import validate_recipe  # noqa: E402
-
-from helpers import GLOBAL_TARGETS, TinyAlternating  # noqa: E402
 
 
 class Tokens(torch.utils.data.Dataset):

@@ -164,7 +164,8 @@ def test_c2w_to_w2c_inverts_pi3_poses():
     assert w2c.shape == (4, 3, 4)
     torch.testing.assert_close(to_homogeneous(w2c) @ c2w, torch.eye(4, dtype=torch.float64).expand(4, 4, 4))
     centre = c2w[:, :3, 3]  # the camera centre lands at the camera-frame origin
-    torch.testing.assert_close((w2c[:, :, :3] @ centre[..., None]).squeeze(-1) + w2c[:, :, 3], torch.zeros(4, 3, dtype=torch.float64))
+    centre_in_camera = (w2c[:, :, :3] @ centre[..., None]).squeeze(-1) + w2c[:, :, 3]
+    torch.testing.assert_close(centre_in_camera, torch.zeros(4, 3, dtype=torch.float64))
 
 
 # ---------------------------------------------------------------- depth

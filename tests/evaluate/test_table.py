@@ -1,13 +1,12 @@
 """The fidelity table: Prime and its baselines at the same exact-head share, against truth and teacher."""
 
 import pytest
+from helpers import randomize_
 
 import primeify
 from primeify.adapters import get_adapter
 from primeify.data.synthetic import SyntheticScenes
 from primeify.evaluate.table import ROWS, fidelity_table, format_fidelity_table
-
-from helpers import randomize_
 
 
 def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
