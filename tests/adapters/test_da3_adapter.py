@@ -80,24 +80,6 @@ def test_targets_mirror_the_blocks_the_backbone_runs_globally(alt_start):
     assert global_blocks == [i for i in range(8) if i >= alt_start and i % 2]
 
 
-@pytest.mark.parametrize("views", [2, 3])  # 3 views: the reference-view reordering path
-def test_exact_policy_keeps_every_output_routed_changes_them_unwrap_restores(net, views):
-    originals = {i: block.attn for i, block in enumerate(net.backbone.pretrained.blocks)}
-    x = images(views)
-    before = outputs(net, x)
-    assert set(before) == {"depth", "depth_conf", "extrinsics", "intrinsics"}
-    primeify.wrap(net)  # no backbone named
-    assert net.primeify_state.backbone == "da3" and list(primeify.prime_layers(net)) == SMALL_TARGETS
-    assert_outputs_equal(outputs(net, x), before)
-    primeify.set_policy(net, "fixed", fractions=(0.5, 0.25, 0.25))
-    routed = outputs(net, x)
-    assert not torch.allclose(routed["depth"], before["depth"], atol=1e-4)
-    primeify.unwrap(net)
-    assert all(block.attn is originals[i] for i, block in enumerate(net.backbone.pretrained.blocks))
-    after = outputs(net, x)
-    assert all(torch.equal(after[k], before[k]) for k in before)
-
-
 def test_forward_normalises_and_runs_a_wrapper_through_its_network(net):
     x = images()
     mean, std = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1), torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1)

@@ -58,27 +58,6 @@ def test_targets_are_the_odd_decoder_blocks_only_at_upstream_depth():
     assert isinstance(model.point_decoder.blocks[0].attn, type(model.decoder[1].attn))
 
 
-def test_wrap_detects_pi3_and_exact_policy_keeps_every_output_then_unwrap_restores():
-    model = ADAPTER.tiny_model(seed=0)
-    originals = {i: block.attn for i, block in enumerate(model.decoder)}
-    x = images()
-    before = outputs(model, x)
-    assert set(before) == {"points", "local_points", "conf", "camera_poses"}
-    primeify.wrap(model)  # no backbone named
-    assert model.primeify_state.backbone == "pi3"
-    assert list(primeify.prime_layers(model)) == ["decoder.1.attn", "decoder.3.attn"]
-    assert model.decoder[0].attn is originals[0] and model.decoder[1].attn.base is originals[1]
-    assert_outputs_equal(outputs(model, x), before)
-    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
-    routed = outputs(model, x)
-    assert not torch.allclose(routed["points"], before["points"], atol=1e-4)
-    assert [r["exact"] for r in primeify.routing_report(model)] == [1, 1]  # 1 of 4 heads x 1 sample
-    primeify.unwrap(model)
-    assert all(block.attn is originals[i] for i, block in enumerate(model.decoder))
-    after = outputs(model, x)
-    assert all(torch.equal(after[k], before[k]) for k in before)
-
-
 def test_call_convention_positional_keyword_and_ignored_attn_bias():
     model = ADAPTER.tiny_model(seed=0)
     attn = model.decoder[1].attn

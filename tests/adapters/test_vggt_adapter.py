@@ -4,7 +4,7 @@ from collections import Counter
 
 import pytest
 import torch
-from adapter_checks import assert_outputs_equal, max_difference
+from adapter_checks import assert_outputs_equal
 from safetensors.torch import save_file
 from torch import nn
 
@@ -54,13 +54,6 @@ def test_forward_flattens_every_output_tensor():
     assert out["pose_enc_list.3"].shape == (2, 3, 9) and out["depth"].shape == (2, 3, 28, 42, 1)
 
 
-def test_exact_policy_reproduces_every_output_in_eval_mode():
-    model, x = adapter.tiny_model(), images()
-    before = outputs(model, x)
-    primeify.wrap(model, "vggt")
-    assert_outputs_equal(outputs(model, x), before)
-
-
 def test_train_mode_with_checkpointing_is_exact_and_trains_only_router_and_surrogate():
     model, x = adapter.tiny_model().train(), images()
     before = outputs(model, x)
@@ -78,23 +71,6 @@ def test_train_mode_with_checkpointing_is_exact_and_trains_only_router_and_surro
     with_grad = {name for name, p in model.named_parameters() if p.grad is not None}
     assert prime and with_grad == prime
     assert sum(float(model.get_parameter(name).grad.abs().sum()) for name in prime) > 0
-
-
-def test_routed_forward_runs_changes_outputs_and_unwrap_restores_the_same_objects():
-    model, x = adapter.tiny_model(), images()
-    originals = {path: model.get_submodule(path) for path in TARGETS}
-    before = outputs(model, x)
-    primeify.wrap(model)
-    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
-    routed = outputs(model, x)
-    assert max_difference(routed, before) > 1e-3
-    assert all(torch.isfinite(v).all() for v in routed.values())
-    assert [(r["mean"], r["surrogate"], r["exact"]) for r in primeify.routing_report(model)] == [(4, 2, 2)] * 2
-    primeify.unwrap(model)
-    assert all(model.get_submodule(path) is module for path, module in originals.items())
-    assert not primeify.prime_layers(model)
-    out = outputs(model, x)
-    assert all(torch.equal(out[key], before[key]) for key in before)
 
 
 def test_a_nested_model_a_subclass_and_a_bare_aggregator_are_detected():

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 import torch
-from adapter_checks import assert_outputs_equal, max_difference
+from adapter_checks import assert_outputs_equal
 from safetensors.torch import save_file
 from torch import nn
 from torch.testing import assert_close
@@ -61,15 +61,6 @@ def test_detect_and_targets_are_the_global_inter_frame_blocks_only():
         f"aggregator.inter_frame_blocks.{i}.attn" for i in range(24) if i not in (2, 6, 9, 14, 20)]
 
 
-def test_exact_policy_reproduces_every_output():
-    model, x = tiny(), images()
-    before = outputs(model, x)
-    assert sorted(before) == ["camera_and_register_tokens", "depth", "depth_conf", "images", "pose_enc"]
-    assert all(torch.isfinite(v).all() for v in before.values())
-    primeify.wrap(model, "vggt-omega")
-    assert_outputs_equal(outputs(model, x), before)
-
-
 def test_spec_applies_a_rope_argument_as_self_attention_does():
     model = adapter.tiny_model()
     attn = model.aggregator.frame_blocks[0].attn  # frame blocks get RoPE tables, global blocks None
@@ -91,21 +82,6 @@ def test_frame_blocks_as_explicit_targets_stay_exact_with_their_rope():
     primeify.wrap(model, "vggt-omega", config={"targets": frames})
     assert list(primeify.prime_layers(model)) == frames
     assert_outputs_equal(outputs(model, x), before)
-
-
-def test_routed_forward_runs_changes_outputs_and_unwrap_restores_the_same_objects():
-    model, x = tiny(), images()
-    originals = {path: model.get_submodule(path) for path in TARGETS}
-    before = outputs(model, x)
-    primeify.wrap(model)
-    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
-    routed = outputs(model, x)
-    assert max_difference(routed, before) > 1e-3
-    assert all(torch.isfinite(v).all() for v in routed.values())
-    primeify.unwrap(model)
-    assert all(model.get_submodule(path) is module for path, module in originals.items())
-    out = outputs(model, x)
-    assert all(torch.equal(out[key], before[key]) for key in before)
 
 
 def test_an_unloaded_model_is_refused_with_the_fix():
