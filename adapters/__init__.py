@@ -6,17 +6,18 @@ from torch import nn
 
 from primeify.errors import BackboneMismatchError
 
-from .base import Adapter, resolve_targets
+from .base import Adapter, SurgeryAdapter, no_builtin_model, resolve_targets
 from .da3 import DA3Adapter
 from .generic import GenericAdapter
 from .pi3 import Pi3Adapter
 from .vggt import VGGTAdapter
 from .vggt_omega import VGGTOmegaAdapter
 
-__all__ = ["Adapter", "resolve_targets", "get_adapter", "detect_adapter", "list_backbones", "register_adapter"]
+__all__ = ["Adapter", "SurgeryAdapter", "no_builtin_model", "resolve_targets", "get_adapter", "detect_adapter",
+           "list_backbones", "register_adapter"]
 
 # Detection tries them in this order; generic is never detected, only named.
-_ADAPTERS: dict[str, Adapter] = {
+_ADAPTERS: dict[str, SurgeryAdapter] = {
     adapter.name: adapter
     for adapter in (
         VGGTAdapter(),
@@ -28,11 +29,12 @@ _ADAPTERS: dict[str, Adapter] = {
 }
 
 
-def register_adapter(adapter: Adapter, *, replace: bool = False) -> Adapter:
+def register_adapter(adapter: SurgeryAdapter, *, replace: bool = False) -> SurgeryAdapter:
     """Add a backbone: ``adapter.name`` becomes a ``--backbone`` / ``wrap(model, backbone=...)`` name, and
-    `detect_adapter` tries it before the generic adapter. An existing name is refused unless ``replace``."""
-    if not isinstance(adapter, Adapter) or not getattr(adapter, "name", None):
-        raise TypeError(f"register_adapter needs an Adapter instance with a name, got {adapter!r}")
+    `detect_adapter` tries it before the generic adapter. An existing name is refused unless ``replace``.
+    A `SurgeryAdapter` can be wrapped; an `Adapter` can also be built, run and measured by the commands."""
+    if not isinstance(adapter, SurgeryAdapter) or not getattr(adapter, "name", None):
+        raise TypeError(f"register_adapter needs an Adapter (or SurgeryAdapter) instance with a name, got {adapter!r}")
     if adapter.name in _ADAPTERS and not replace:
         raise ValueError(f"backbone {adapter.name!r} is already registered ({type(_ADAPTERS[adapter.name]).__name__}); "
                          "pass replace=True to override it")
@@ -47,7 +49,7 @@ def list_backbones() -> list[str]:
     return list(_ADAPTERS)
 
 
-def get_adapter(name: str, *, preset: str | None = None) -> Adapter:
+def get_adapter(name: str, *, preset: str | None = None) -> SurgeryAdapter:
     """The adapter called ``name``; a clear error listing the known ones otherwise.
 
     ``preset``: for ``da3`` only, the upstream preset its `build` gives a checkpoint file that does not name one.
@@ -61,7 +63,7 @@ def get_adapter(name: str, *, preset: str | None = None) -> Adapter:
     return DA3Adapter(preset=preset)
 
 
-def detect_adapter(model: nn.Module) -> Adapter:
+def detect_adapter(model: nn.Module) -> SurgeryAdapter:
     """The adapter whose backbone ``model`` is, from its module tree."""
     found = [adapter for adapter in _ADAPTERS.values() if adapter.detect(model)]
     if not found:

@@ -24,29 +24,19 @@ from primeify.spec import AttentionSpec
 __all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream"]
 
 
-class Adapter:
-    """One backbone family. Subclasses set the class attributes and override what differs.
+class SurgeryAdapter:
+    """Where a model's global attention is, and how it is called: all that `primeify.wrap` needs.
 
     Attributes:
         name: the backbone name used by ``wrap(model, backbone=...)`` and ``--backbone``.
         description: one line for ``primeify inspect`` and listings.
         expected: what `detect` looks for in the module tree, in words, for the mismatch error.
-        install: the command that installs the upstream package (named in errors).
-        patch_size: image patch size in pixels.
-        special_tokens: tokens per frame that are not patches (camera, register, cls).
-        default_resolution: (height, width) of the backbone's default input, for token counts
-            (None where the adapter does not know it, as for ``generic``).
     """
 
     name: str = ""
     description: str = ""
     expected: str = ""
-    install: str = ""
-    patch_size: int = 14
-    special_tokens: int = 0
-    default_resolution: tuple[int, int] | None = None
 
-    # -- the module tree -------------------------------------------------------------------------
     def detect(self, model: nn.Module) -> bool:
         """Whether ``model`` is of this backbone, judged from its module tree (not its class name)."""
         return False
@@ -67,6 +57,30 @@ class Adapter:
             from .common import mismatch_error  # common builds on this module
 
             raise mismatch_error(self, model, self.expected)
+
+
+def no_builtin_model(name: str) -> str:
+    """Why a command cannot build a model of a surgery-only backbone, and what to do instead."""
+    return (f"the {name} backbone has no built-in architecture, so primeify cannot build it (from --weights, a trained "
+            f"teacher or a tiny configuration): build your model in Python and use the Python API, "
+            f"primeify.wrap(model, {name!r}, config={{'targets': [...module paths or re: patterns...]}}) and "
+            "primeify.Distiller to distil it (see examples/distill_your_model.py)")
+
+
+class Adapter(SurgeryAdapter):
+    """A backbone primeify runs itself: surgery, plus how to run, feed, measure and build the model.
+
+    Attributes:
+        install: the command that installs the upstream package (named in errors).
+        patch_size: image patch size in pixels.
+        special_tokens: tokens per frame that are not patches (camera, register, cls).
+        default_resolution: (height, width) of the backbone's default input, for token counts.
+    """
+
+    install: str = ""
+    patch_size: int = 14
+    special_tokens: int = 0
+    default_resolution: tuple[int, int] | None = None
 
     # -- running it ------------------------------------------------------------------------------
     def forward(self, model: nn.Module, images: Tensor) -> dict[str, Tensor]:

@@ -8,27 +8,18 @@ RoPE callable). It works for timm ViTs, MapAnything, StreamVGGT and the like.
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
-
 from torch import nn
 
-from primeify.errors import NoBuiltinModelError
 from primeify.spec import AttentionSpec
 
-from .base import Adapter
+from .base import SurgeryAdapter
 
-__all__ = ["GenericAdapter", "NO_BUILTIN_MODEL"]
-
-NO_BUILTIN_MODEL = (
-    "the generic backbone has no built-in architecture, so primeify cannot build it (from --weights, a trained "
-    "teacher or a tiny configuration): build your model in Python and use the Python API, "
-    "primeify.wrap(model, 'generic', config={'targets': [...module paths or re: patterns...]}) and "
-    "primeify.distill.trainer.Distiller to distil it (see examples/distill_your_model.py)"
-)
+__all__ = ["GenericAdapter"]
 
 
-class GenericAdapter(Adapter):
+class GenericAdapter(SurgeryAdapter):
+    """Surgery only: primeify cannot build, run or measure a model it does not know (`no_builtin_model`)."""
+
     name = "generic"
     description = "any fused-qkv attention, targets given as paths or re: patterns"
 
@@ -43,9 +34,3 @@ class GenericAdapter(Adapter):
 
     def check_model(self, model: nn.Module) -> None:
         """Any model: the targets' own checks (`AttentionSpec.check`) say whether they fit."""
-
-    def tiny_model(self, seed: int = 0) -> nn.Module:
-        raise NoBuiltinModelError(NO_BUILTIN_MODEL)
-
-    def build(self, weights: str | Path, **kwargs: Any) -> nn.Module:
-        raise NoBuiltinModelError(NO_BUILTIN_MODEL)

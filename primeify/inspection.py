@@ -39,10 +39,8 @@ def inspect(model: nn.Module, backbone: str | None = None, *,
         heads, head_dim = spec.num_heads(module), spec.head_dim(module)
         layers.append({"path": path, "class": type(module).__name__, "heads": heads, "head_dim": head_dim,
                        "added_parameters": _added_parameters(heads, head_dim, config)})
-    try:
-        tokens = adapter.tokens_per_frame()
-    except NotImplementedError:
-        tokens = None
+    # A surgery-only adapter (generic) knows no resolution.
+    tokens = adapter.tokens_per_frame() if getattr(adapter, "default_resolution", None) else None
     base_params = sum(p.numel() for p in model.parameters())
     added = sum(layer["added_parameters"] for layer in layers)
     return {

@@ -61,10 +61,11 @@ def _configure_logging(verbose: bool) -> None:
 
 def _check_inputs(args: argparse.Namespace) -> None:
     """What can be refused before any work: a backbone the CLI cannot build, --plot without matplotlib."""
-    if getattr(args, "backbone", None) == "generic":
-        from ..adapters.generic import NO_BUILTIN_MODEL
+    if getattr(args, "backbone", None) is not None:
+        from ..adapters import Adapter, get_adapter, no_builtin_model
 
-        raise UsageError(f"--backbone generic: {NO_BUILTIN_MODEL}")
+        if not isinstance(get_adapter(args.backbone), Adapter):  # surgery only: nothing to build or run
+            raise UsageError(f"--backbone {args.backbone}: {no_builtin_model(args.backbone)}")
     if getattr(args, "plot", None):
         from ..plots import pyplot
 

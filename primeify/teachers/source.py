@@ -14,6 +14,7 @@ from typing import Any
 
 from torch import nn
 
+from ..errors import NoBuiltinModelError
 from .card import describe_teacher, is_teacher_dir, load_teacher, shipped_teacher_dir
 
 __all__ = ["resolve_teacher"]
@@ -30,6 +31,10 @@ def resolve_teacher(adapter: Any, weights: str | Path | None = None, *, seed: in
         seed: the tiny random configuration's seed, where it is used.
         record: an artifact's teacher record; used when ``weights`` is None.
     """
+    from primeify.adapters import Adapter, no_builtin_model
+
+    if not isinstance(adapter, Adapter):
+        raise NoBuiltinModelError(no_builtin_model(adapter.name))
     if weights is None and record is not None:
         kind = record.get("kind", "random" if record.get("weights") is None else "checkpoint")
         if kind == "random":

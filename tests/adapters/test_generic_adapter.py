@@ -99,7 +99,8 @@ def test_generic_has_no_built_in_model_and_says_how_to_use_the_python_api():
     with pytest.raises(NoBuiltinModelError, match=r"no built-in architecture.*primeify\.wrap\(model, 'generic'"):
         resolve_teacher(get_adapter("generic"))  # what a command without --weights builds
     with pytest.raises(NoBuiltinModelError, match=r"examples/distill_your_model\.py"):
-        get_adapter("generic").build("model.pt")
+        resolve_teacher(get_adapter("generic"), "model.pt")
+    assert not hasattr(get_adapter("generic"), "build")  # surgery only: no stubs that raise
 
 
 class TimmLikeAttention(nn.Module):

@@ -38,5 +38,5 @@ def test_a_taken_name_or_a_non_adapter_is_refused(registered):
     with pytest.raises(ValueError, match="'my-vggt' is already registered .*replace=True"):
         register_adapter(MyVGGT())
     assert register_adapter(MyVGGT(), replace=True).name == "my-vggt"
-    with pytest.raises(TypeError, match="needs an Adapter instance"):
+    with pytest.raises(TypeError, match=r"needs an Adapter \(or SurgeryAdapter\) instance"):
         register_adapter(object())
