@@ -117,7 +117,9 @@ def test_convert_on_an_image_folder_skips_and_counts_unreadable_images(tmp_path,
     with pytest.warns(UserWarning, match="frame_002"):
         code = main(["convert", "--backbone", "pi3", "--data", str(data), "--out", str(out), "--recipe", "demo",
                      "data.views=2", "data.val_samples=1", "distill.stage1.epochs=1", "distill.stage2.epochs=1"])
-    assert code == 0, capsys.readouterr().err
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "DEMONSTRATION" not in printed.out and "teacher: trained synthetic teacher pi3-s" in printed.out  # real data
     summary = json.loads((out / "summary.json").read_text())
     assert any("frame_002" in p for p in summary["skipped_images"])
     assert summary["train_samples"] >= 2
