@@ -201,14 +201,17 @@ class DA3Adapter(Adapter):
 
     def _network(self, preset: str) -> nn.Module:
         """A randomly initialised upstream network of ``preset``, built from its config without the hub."""
-        with warnings.catch_warnings():  # upstream's own deprecated omegaconf call: nothing a user can act on
+        # Upstream's own deprecated calls (omegaconf's register_new_resolver, torch.jit.script at import, on recent
+        # torch): nothing a user can act on.
+        with warnings.catch_warnings():
             warnings.filterwarnings("ignore", r"register_new_resolver\(\) is deprecated", UserWarning)
+            warnings.filterwarnings("ignore", r"`torch\.jit\.script` is deprecated", FutureWarning)
             cfg = import_upstream("depth_anything_3.cfg", self.install, self.name)
-        registry = import_upstream("depth_anything_3.registry", self.install, self.name).MODEL_REGISTRY
-        _log_through_logging(import_upstream("depth_anything_3.utils.logger", self.install, self.name).logger)
-        if preset not in registry:
-            raise ValueError(f"unknown Depth Anything 3 preset {preset!r}; known: {', '.join(registry)}")
-        return cfg.create_object(cfg.load_config(registry[preset]))
+            registry = import_upstream("depth_anything_3.registry", self.install, self.name).MODEL_REGISTRY
+            _log_through_logging(import_upstream("depth_anything_3.utils.logger", self.install, self.name).logger)
+            if preset not in registry:
+                raise ValueError(f"unknown Depth Anything 3 preset {preset!r}; known: {', '.join(registry)}")
+            return cfg.create_object(cfg.load_config(registry[preset]))
 
 
 def _with_tied_aliases(model: nn.Module, state: dict[str, Tensor]) -> dict[str, Tensor]:

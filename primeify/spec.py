@@ -82,6 +82,9 @@ class AttentionSpec:
         if extra:  # e.g. timm's scale_norm LayerNorm before `proj`: the routed path would skip it
             problems.append(f"child module(s) {', '.join(extra)} are not part of the recipe (the routed path "
                             "would skip them; leave this module out of the targets)")
+        own = [f"`{name}`" for name, _ in base.named_parameters(recurse=False)]
+        if own:  # e.g. EVA's q_bias / v_bias, added to qkv's output by hand: the routed path would drop them
+            problems.append(f"parameter(s) {', '.join(own)} of the module itself are not part of the recipe")
         if not isinstance(getattr(base, "scale", 1.0), (int, float)):
             problems.append(f"`scale` is a {type(base.scale).__name__}, not a number")
         if problems:
