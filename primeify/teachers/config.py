@@ -29,6 +29,8 @@ _MODEL = {
         "num_heads": Field(int, 6, minimum=1),
         "depth": Field(int, 6, minimum=1),  # frame/global block pairs
         "camera_trunk_depth": Field(int, 1, minimum=1),
+        "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
+        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem")),  # conv_stem: see primeify.twins.stem
     },
     "pi3": {
         "embed_dim": Field(int, 192, minimum=8),
@@ -37,6 +39,7 @@ _MODEL = {
         "encoder_depth": Field(int, 2, minimum=1),
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
+        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem")),
     },
 }
 
@@ -49,7 +52,7 @@ _LOSS = {
         # the gradient-matching term is L1: at 1.0 it pulled the linear dense heads to flat depth maps
         "gradient": Field(float, 0.1, minimum=0.0),
         "conf_alpha": Field(float, 0.2, minimum=0.0),
-        "log_depth": Field(bool, False),  # regress log depth: relative errors, as AbsRel counts them
+        "log_depth": Field(bool, True),  # regress log depth: relative errors, as AbsRel counts them
     },
     "pi3": {
         "camera": Field(float, 5.0, minimum=0.0),  # relative-pose errors are small numbers: weigh them up
@@ -147,11 +150,13 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
         from ..twins.vggt import VGGT
 
         model: nn.Module = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
-                                num_heads=m["num_heads"], patch_embed="conv", camera_heads=m["num_heads"],
-                                camera_trunk_depth=m["camera_trunk_depth"])
+                                num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
+                                camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"])
+        model.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
     else:
         from ..twins.pi3 import Pi3
 
         model = Pi3(embed_dim=m["embed_dim"], num_heads=m["num_heads"], dec_depth=2 * m["depth"],
-                    enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"])
+                    enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"],
+                    patch_embed=m["patch_embed"])
     return model.eval()
