@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import UsageError, adapter_for, floats, ints, min_tokens_arg, preset_argument, teacher_for
+from .common import UsageError, adapter_for, floats, ints, min_tokens_arg, model_arguments, teacher_for
 
 __all__ = ["add_parser", "run", "run_layer"]
 
@@ -108,10 +108,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench = commands.add_parser("bench", help="measure speed against the original in the same run",
                                 description="Full forward pass, original vs Prime, per frame count; `bench layer` "
                                 "for one global-attention layer.")
-    bench.add_argument("--backbone", choices=backbones)
-    bench.add_argument("--weights", help="local checkpoint or teacher folder (default: the artifact's teacher, else "
-                       "the shipped trained teacher, else the tiny configuration)")
-    preset_argument(bench)
+    model_arguments(bench, backbones, "local checkpoint or teacher folder (default: the artifact's teacher, else "
+                    "the shipped trained teacher, else the tiny configuration)", required=False)
     bench.add_argument("--artifact", help="trained artifact from `primeify convert` (routed policy)")
     bench.add_argument("--fractions", type=lambda t: floats(t, 3), help="force the routing mix mean,surrogate,exact")
     bench.add_argument("--frames", type=ints, default=[2, 4, 8], help="comma-separated frame counts")

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from .common import UsageError, adapter_for, preset_argument, samples_for_args, teacher_for
+from .common import UsageError, adapter_for, model_arguments, samples_for_args, teacher_for
 
 __all__ = ["add_parser", "run"]
 
@@ -51,10 +51,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
                                     "or fidelity floor", description="Explore exact-head shares on the teacher's hidden "
                                     "states, check each on the routed model, and write the cheapest point meeting every "
                                     "--target into the artifact (an unreachable target leaves it unchanged, exit 1).")
-    calibrate.add_argument("--backbone", required=True, choices=backbones)
+    model_arguments(calibrate, backbones, "local checkpoint or teacher folder (default: the teacher the artifact came from)")
     calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
-    calibrate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came from)")
-    preset_argument(calibrate)
     calibrate.add_argument("--target", action="append", required=True, metavar="KEY=VALUE",
                            help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
                            "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")

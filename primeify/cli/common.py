@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 __all__ = ["UsageError", "floats", "ints", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
-           "with_matching_truth", "preset_argument", "run_arguments"]
+           "with_matching_truth", "model_arguments", "run_arguments"]
 
 
 class UsageError(Exception):
@@ -90,10 +90,13 @@ def with_matching_truth(sample: dict) -> dict:
     return sample
 
 
-def preset_argument(parser: argparse.ArgumentParser) -> None:
-    """--preset, for a DA3 --weights file that does not name its preset (no config.json beside it)."""
+def model_arguments(parser: argparse.ArgumentParser, backbones: list[str], weights_help: str, *,
+                    required: bool = True) -> None:
+    """--backbone, --weights and --preset (for a DA3 --weights file that does not name its preset)."""
     from ..adapters.da3 import GLOBAL_PRESETS
 
+    parser.add_argument("--backbone", required=required, choices=backbones)
+    parser.add_argument("--weights", help=weights_help)
     parser.add_argument("--preset", choices=GLOBAL_PRESETS, metavar="NAME",
                         help=f"Depth Anything 3 preset of a --weights file without config.json: {', '.join(GLOBAL_PRESETS)}")
 

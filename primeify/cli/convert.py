@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import preset_argument, run_arguments
+from .common import model_arguments, run_arguments
 
 __all__ = ["add_parser", "run"]
 
@@ -27,13 +27,12 @@ def run(args: argparse.Namespace) -> int:
 def add_parser(commands: Any, backbones: list[str]) -> None:
     convert = commands.add_parser("convert", help="distil a backbone into its Prime version (an artifact)",
                                   description="Distil routers and surrogates for a backbone. With no --weights and no "
-                                  "--data, runs the embedded demonstration: a tiny backbone on synthetic scenes.")
-    convert.add_argument("--backbone", required=True, choices=backbones)
-    convert.add_argument("--weights", help="local checkpoint file or folder of the upstream model, or a teacher folder "
-                         "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
+                                  "--data, runs the embedded demonstration: the backbone's shipped trained teacher "
+                                  "(or, without one, its tiny random-weight configuration) on synthetic scenes.")
+    model_arguments(convert, backbones, "local checkpoint file or folder of the upstream model, or a teacher folder "
+                    "from `primeify teacher train` (default: the backbone's shipped trained teacher)")
     convert.add_argument("--data", help="folder of images, or of scene folders of images")
     convert.add_argument("--recipe", help="shipped recipe name or YAML path (default: the backbone's; demo without "
                          "weights and data)")
-    preset_argument(convert)
     run_arguments(convert, "the artifact", "the summary", "recipe overrides, e.g. distill.stage1.lr=3e-4")
     convert.set_defaults(func=run)

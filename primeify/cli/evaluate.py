@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import UsageError, adapter_for, ints, preset_argument, samples_for_args, teacher_for, with_matching_truth
+from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for, with_matching_truth
 
 __all__ = ["add_parser", "run"]
 
@@ -68,10 +68,8 @@ def run(args: argparse.Namespace) -> int:
 
 def add_parser(commands: Any, backbones: list[str]) -> None:
     evaluate = commands.add_parser("eval", help="Prime vs teacher (fidelity) and vs ground truth, side by side")
-    evaluate.add_argument("--backbone", required=True, choices=backbones)
-    evaluate.add_argument("--weights", help="local checkpoint or teacher folder (default: the teacher the artifact came "
-                          "from; without --artifact, the shipped trained teacher)")
-    preset_argument(evaluate)
+    model_arguments(evaluate, backbones, "local checkpoint or teacher folder (default: the teacher the artifact came "
+                    "from; without --artifact, the shipped trained teacher)")
     evaluate.add_argument("--artifact", help="artifact folder from `primeify convert`; without it, the trained teacher "
                           "itself is measured on its held-out scenes against trivial baselines")
     evaluate.add_argument("--data", help="image folders (ground truth from cameras.json / depth/*.npy when present); "

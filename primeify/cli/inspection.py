@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import adapter_for, preset_argument
+from .common import adapter_for, model_arguments
 
 __all__ = ["add_parser", "run"]
 
@@ -24,9 +24,7 @@ def run(args: argparse.Namespace) -> int:
 
 def add_parser(commands: Any, backbones: list[str]) -> None:
     inspect = commands.add_parser("inspect", help="show the global-attention targets and what a wrap adds")
-    inspect.add_argument("--backbone", required=True, choices=backbones)
-    inspect.add_argument("--weights", help="local checkpoint or teacher folder (default: the shipped trained teacher, "
-                         "else the tiny configuration)")
-    preset_argument(inspect)
+    model_arguments(inspect, backbones, "local checkpoint or teacher folder (default: the shipped trained teacher, "
+                    "else the tiny configuration)")
     inspect.add_argument("--json", action="store_true")
     inspect.set_defaults(func=run)
