@@ -24,7 +24,7 @@ from .calibrate import calibrate_thresholds, choose, explore
 from .compare import add_counts, output_errors, run_under
 from .policy import MODE_NAMES
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
-from .runs import RUN_RECORD, RunFolder, changed_keys, refuse_changes
+from .runs import RUN_RECORD, RunFolder, refuse_changes
 from .surgery import apply_thresholds, prime_layers, set_policy, wrap
 from .teachers.source import resolve_teacher
 
@@ -129,14 +129,14 @@ def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | No
                            f"resume it with --backbone {saved['backbone']}"], "command line")
     wanted = (load_recipe(recipe, extra, backbone=backbone, backbones=list_backbones()) if recipe else
               validate_recipe(merge(saved, parse_overrides(extra)), "command line", list_backbones()))
-    refuse_changes(changed_keys(saved, wanted), str(recipe or "command line"))
+    refuse_changes(saved, wanted, str(recipe or "command line"))
     return wanted
 
 
-def _teacher(folder: RunFolder, mode: str, adapter: Any, weights: str | Path | None,
+def _teacher(folder: RunFolder, saved: dict[str, Any] | None, adapter: Any, weights: str | Path | None,
              seed: int) -> tuple[nn.Module, dict[str, Any]]:
-    """The model to distil; on --resume the one the run started from (another --weights is refused)."""
-    saved = folder.read_record().get("teacher") if mode == "resume" else None
+    """The model to distil; on --resume (``saved``: the run's teacher record) the one the run started from
+    (another --weights is refused)."""
     if saved is not None and weights is not None and str(weights) != saved.get("weights"):
         raise RecipeError([f"--weights: the run in {folder.out} distils {saved['description']}, not {weights}; "
                            "resume without --weights"], "command line")
@@ -161,13 +161,14 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     adapter = get_adapter(backbone, preset=preset)
     folder = RunFolder(out, RUN_FILES, RESULTS, f"primeify convert --backbone {backbone}")
     mode = folder.check(resume, overwrite)  # on every process, before any of them writes
-    demo = folder.read_record().get("demo", False) if mode == "resume" else weights is None and data is None
+    record = folder.read_record() if mode == "resume" else {}  # what a resumed run was started from
+    demo = record.get("demo", False) if mode == "resume" else weights is None and data is None
     if data is not None and not Path(data).is_dir():
         raise FileNotFoundError(f"--data {data}: no such folder (expected images, or folders of images per scene)")
     extra = list(overrides) + (["data.source=folder", f"data.path={data}"] if data is not None else [])
     cfg = _recipe(folder, mode, backbone, recipe, extra, demo)
     seed = cfg["distill"]["seed"]
-    model, teacher = _teacher(folder, mode, adapter, weights, seed)
+    model, teacher = _teacher(folder, record.get("teacher"), adapter, weights, seed)
     if demo:
         log(f"DEMONSTRATION: {teacher['description']}, on synthetic scenes (pass --weights and --data for a real run)")
     else:

@@ -23,7 +23,7 @@ from typing import Any
 from .distill.checkpoint import latest_checkpoint
 from .recipe import RecipeError
 
-__all__ = ["RunFolder", "flatten", "changed_keys", "MAY_CHANGE_ON_RESUME", "REPLACED", "RUN_RECORD"]
+__all__ = ["RunFolder", "flatten", "changed_keys", "refuse_changes", "MAY_CHANGE_ON_RESUME", "REPLACED", "RUN_RECORD"]
 
 REPLACED = ".replaced"
 RUN_RECORD = "run.json"
@@ -48,7 +48,9 @@ def changed_keys(saved: dict[str, Any], wanted: dict[str, Any], may_change: Sequ
     return [f"{k} (run: {have.get(k)!r}, given: {want.get(k)!r})" for k in sorted(keys)]
 
 
-def refuse_changes(changes: list[str], source: str = "command line") -> None:
+def refuse_changes(saved: dict[str, Any], wanted: dict[str, Any], source: str = "command line") -> None:
+    """Raise `RecipeError` naming every key ``wanted`` changes in a resumed run's ``saved`` configuration."""
+    changes = changed_keys(saved, wanted)
     if changes:
         raise RecipeError([f"{c}: a resumed run keeps what it was started with; start a new run (another --out, or "
                            "--overwrite) to change it" for c in changes], source)

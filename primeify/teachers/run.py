@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from ..runs import RunFolder, changed_keys, flatten, refuse_changes
+from ..runs import RunFolder, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 
@@ -31,8 +31,9 @@ def _resolve(backbone: str, folder: RunFolder, mode: str, overrides: Sequence[st
     if mode != "resume":
         return teacher_config(backbone, overrides)
     saved = load_teacher_config(folder.config_path, backbone)
-    refuse_changes(changed_keys(saved, teacher_config(backbone, overrides, raw=saved)))  # overrides validated, coerced
-    return teacher_config(backbone, overrides, raw=saved)
+    wanted = teacher_config(backbone, overrides, raw=saved)  # overrides validated and coerced
+    refuse_changes(saved, wanted)
+    return wanted
 
 
 def describe_run(cfg: dict[str, Any]) -> str:
