@@ -23,9 +23,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .compare import run_under
+from .compare import add_counts, heads_per_mode, run_under
 from .evaluate.metrics import depth_metrics, pose_metrics
-from .policy import MODE_NAMES
 from .surgery import apply_thresholds, min_tokens_set_to, policy_set, prime_layers
 
 __all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "thresholds_for", "calibrate_thresholds",
@@ -101,16 +100,16 @@ def explore(adapter: Any, model: nn.Module, samples: Sequence[Tensor], mean_frac
     for fraction in candidates:
         tau = thresholds_for(s, fraction, mean_fraction, units)
         apply_thresholds(model, *tau)
-        counts, aucs, rels, began = dict.fromkeys(MODE_NAMES, 0), [], [], time.perf_counter()
+        totals, aucs, rels, began = {}, [], [], time.perf_counter()
         for images, truth in zip(samples, teacher):
             H, W = images.shape[-2:]
             prime = run_under(adapter.forward, model, images[None], "routed")
             pred = adapter.geometry(prime.outputs, H, W)
-            for layer in prime.modes.values():
-                counts = {m: counts[m] + layer[m] for m in MODE_NAMES}
+            add_counts(totals, prime.modes)
             if images.shape[0] > 1:
                 aucs.append(float(pose_metrics(pred["extrinsics"][0].float(), truth["extrinsics"][0])["auc@30"]))
             rels.append(float(depth_metrics(pred["depth"][0].float(), truth["depth"][0], align="frame")["abs_rel"]))
+        counts = heads_per_mode(totals)
         total = max(1, sum(counts.values()))
         rows.append({"exact_fraction": fraction, "tau_low": tau[0], "tau_high": tau[1],
                      "mix": {k: v / total for k, v in counts.items()},

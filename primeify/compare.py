@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from .policy import MODE_NAMES
 from .surgery import mode_counts, policy_set, prime_layers
 
-__all__ = ["Pass", "run_under", "output_errors", "relative_error", "add_counts"]
+__all__ = ["Pass", "run_under", "output_errors", "relative_error", "add_counts", "heads_per_mode"]
 
 
 @dataclass
@@ -71,3 +71,8 @@ def add_counts(total: dict[str, dict[str, int]], modes: dict[str, dict[str, int]
         for mode in MODE_NAMES:
             row[mode] += counts[mode]
     return total
+
+
+def heads_per_mode(modes: dict[str, dict[str, int]]) -> dict[str, int]:
+    """Heads per mode summed over every layer of ``modes`` (a pass's, or `add_counts`' totals)."""
+    return {mode: sum(layer[mode] for layer in modes.values()) for mode in MODE_NAMES}

@@ -21,8 +21,7 @@ from torch.utils.data import Dataset, Subset
 
 from . import export
 from .calibrate import calibrate_thresholds, choose, explore
-from .compare import add_counts, output_errors, run_under
-from .policy import MODE_NAMES
+from .compare import add_counts, heads_per_mode, output_errors, run_under
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
 from .runs import RUN_RECORD, RunFolder, refuse_changes
 from .surgery import apply_thresholds, prime_layers, set_policy, wrap
@@ -109,7 +108,7 @@ def held_out_report(model: nn.Module, forward: Callable, dataset: Dataset, batch
         teacher, prime = run_under(forward, model, images, "exact"), run_under(forward, model, images, "routed")
         add_counts(totals, prime.modes)
         errors += output_errors(prime.outputs, teacher.outputs).values()
-    heads = {mode: sum(t[mode] for t in totals.values()) for mode in MODE_NAMES}
+    heads = heads_per_mode(totals)
     n = max(1, sum(heads.values()))
     return {"layers": totals, "mix": {mode: count / n for mode, count in heads.items()},
             "relative_output_error": sum(errors) / len(errors) if errors else 0.0}

@@ -20,8 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import add_counts, output_errors, run_under
-from ..policy import MODE_NAMES
+from ..compare import add_counts, heads_per_mode, output_errors, run_under
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
@@ -75,7 +74,7 @@ def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], 
             prime_gt.append(_geometry_metrics(g_prime, truth, valid, align, icp))
         if progress is not None:
             progress(n + 1)
-    heads = {mode: sum(m[mode] for m in mix.values()) for mode in MODE_NAMES}
+    heads = heads_per_mode(mix)
     total = max(1, sum(heads.values()))
     return {
         "samples": len(output_rows),

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import run_under
+from ..compare import heads_per_mode, run_under
 from ..policy import BINARY, MODE_NAMES
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
@@ -65,7 +65,7 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
             H, W = images.shape[-2:]
             runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
                     "prime": run_under(adapter.forward, model, images, "routed")}
-            heads = _heads(runs["prime"].modes)
+            heads = heads_per_mode(runs["prime"].modes)
             total = sum(heads.values())
             fractions = tuple(heads[m] / total for m in MODE_NAMES)
             runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random")
@@ -75,7 +75,7 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
             for name, run in runs.items():
                 geo = geometry[name]
-                mixes[name] = {m: mixes[name][m] + n for m, n in _heads(run.modes).items()}
+                mixes[name] = {m: mixes[name][m] + n for m, n in heads_per_mode(run.modes).items()}
                 if "depth" in sample:
                     rows[name]["gt"].append(_scores(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
                                                     sample["valid"], point_stride))
@@ -97,11 +97,6 @@ def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples
 
 def _first(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v[0].float().cpu() for k, v in outputs.items()}
-
-
-def _heads(modes: dict[str, dict[str, int]]) -> dict[str, int]:
-    """Heads per mode over every layer of a pass."""
-    return {m: sum(layer[m] for layer in modes.values()) for m in MODE_NAMES}
 
 
 def _shares(mix: dict[str, int]) -> dict[str, float]:
