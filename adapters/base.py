@@ -13,6 +13,7 @@ import importlib
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import torch
@@ -122,7 +123,7 @@ class Adapter(SurgeryAdapter):
         raise NotImplementedError(f"adapter {self.name!r} cannot build from a checkpoint")
 
 
-def import_upstream(module: str, install: str, backbone: str) -> Any:
+def import_upstream(module: str, install: str, backbone: str) -> ModuleType:
     """Import an upstream module, or say which command installs it."""
     try:
         return importlib.import_module(module)

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from primeify.errors import BackboneMismatchError
 
-from .base import Adapter
+from .base import SurgeryAdapter
 
 __all__ = ["find_submodules", "join_path", "describe_model", "mismatch_error", "flatten_outputs", "drop_disabled_heads"]
 
@@ -31,7 +31,7 @@ def describe_model(model: nn.Module, limit: int = 8) -> str:
     return f"{type(model).__name__} with top-level children [{shown or 'none'}]"
 
 
-def mismatch_error(adapter: Adapter, model: nn.Module, expected: str) -> BackboneMismatchError:
+def mismatch_error(adapter: SurgeryAdapter, model: nn.Module, expected: str) -> BackboneMismatchError:
     """The error for a model that is not of ``adapter``'s backbone: what was expected, what was found, what to do.
 
     Args:

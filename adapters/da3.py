@@ -23,7 +23,7 @@ import logging
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -75,8 +75,8 @@ def _is_vit(module: nn.Module) -> bool:
 
 def _global_blocks(vit: nn.Module) -> list[int]:
     """Indices of the blocks the backbone loop runs as global attention."""
-    start = vit.alt_start
-    return [i for i in range(len(vit.blocks)) if start != -1 and i >= start and i % 2 == 1]
+    start = cast(int, vit.alt_start)
+    return [i for i in range(len(cast(nn.ModuleList, vit.blocks))) if start != -1 and i >= start and i % 2 == 1]
 
 
 class DA3Adapter(Adapter):
@@ -127,7 +127,8 @@ class DA3Adapter(Adapter):
         A ``DepthAnything3`` wrapper is run through its network (``.model``): the wrapper's own forward
         runs under inference mode and fp16/bf16 autocast. Nested outputs get dotted keys.
         """
-        net = model.model if isinstance(getattr(model, "model", None), nn.Module) and self.detect(model.model) else model
+        inner = getattr(model, "model", None)
+        net = inner if isinstance(inner, nn.Module) and self.detect(inner) else model
         mean = torch.tensor(_IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(3, 1, 1)
         std = torch.tensor(_IMAGENET_STD, device=images.device, dtype=images.dtype).view(3, 1, 1)
         return flatten_outputs(net((images - mean) / std))
@@ -175,7 +176,8 @@ class DA3Adapter(Adapter):
             torch.manual_seed(seed)
             return self._network("da3-small").eval()
 
-    def build(self, weights: str | Path, *, preset: str | None = None) -> nn.Module:
+    # Takes no other keyword arguments (the preset fixes the network): narrower than Adapter.build's **kwargs.
+    def build(self, weights: str | Path, *, preset: str | None = None) -> nn.Module:  # type: ignore[override]
         """The upstream network (``DepthAnything3Net``, what ``DepthAnything3.model`` holds) from a local checkpoint.
 
         Args:
@@ -263,7 +265,7 @@ def _preset(path: Path, preset: str | None) -> str:
                          f"on the command line or build(weights, preset='da3-small') in Python, or give a folder "
                          f'holding it as model.safetensors beside a config.json {{"model_name": NAME}}; presets with '
                          f"global attention: {', '.join(GLOBAL_PRESETS)}")
-    return preset or saved
+    return cast(str, preset or saved)  # one of them is given: checked above
 
 
 def _saved_preset(config: Path) -> str | None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from torch import Tensor, nn
 
@@ -54,10 +54,11 @@ class Pi3AttentionSpec(AttentionSpec):
     def qkv(self, base: nn.Module, x: Tensor, call: BoundCall) -> tuple[Tensor, Tensor, Tensor]:
         B, N, C = x.shape
         H = self.num_heads(base)
-        qkv = base.qkv(x).reshape(B, N, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, B, H, N, d)
+        qkv = cast(nn.Module, base.qkv)(x).reshape(B, N, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, B, H, N, d)
         q, k, v = qkv.unbind(0)  # (B, H, N, d) each
         # The cast matters under autocast, where LayerNorm returns float32 and RoPE runs in q's dtype.
-        q, k = base.q_norm(q).to(v.dtype), base.k_norm(k).to(v.dtype)
+        q_norm, k_norm = cast(nn.Module, base.q_norm), cast(nn.Module, base.k_norm)
+        q, k = q_norm(q).to(v.dtype), k_norm(k).to(v.dtype)
         rope, pos = self.rope(base, call), call.get("xpos")
         if rope is not None and pos is not None:
             q, k = rope(q, pos), rope(k, pos)
@@ -95,7 +96,7 @@ class Pi3Adapter(Adapter):
     def targets(self, model: nn.Module) -> list[str]:
         return [join_path(path, f"decoder.{i}.attn")
                 for path, root in find_submodules(model, _is_pi3)
-                for i in range(1, len(root.decoder), 2)]
+                for i in range(1, len(cast(nn.ModuleList, root.decoder)), 2)]
 
     def spec(self, model: nn.Module, path: str, module: nn.Module) -> AttentionSpec:
         return _SPEC

@@ -13,7 +13,7 @@ aggregator passes ``pos`` positionally to the checkpointed *block*, which is not
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from torch import Tensor, nn
 
@@ -59,7 +59,7 @@ class VGGTAdapter(Adapter):
     def targets(self, model: nn.Module) -> list[str]:
         return [join_path(path, f"global_blocks.{i}.attn")
                 for path, aggregator in find_submodules(model, _is_aggregator)
-                for i in range(len(aggregator.global_blocks))]
+                for i in range(len(cast(nn.ModuleList, aggregator.global_blocks)))]
 
     def spec(self, model: nn.Module, path: str, module: nn.Module) -> AttentionSpec:
         return _SPEC

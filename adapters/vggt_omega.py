@@ -15,10 +15,10 @@ refuses it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -54,7 +54,7 @@ class OmegaAttentionSpec(AttentionSpec):
         q, k, v = super().qkv(base, x, call)  # module-called qkv (masked K bias), q/k norms when not None
         if call.get("rope") is not None:
             # Rotates only the trailing patch tokens, in the tables' dtype, exactly as upstream does.
-            q, k = base.apply_rope(q, k, call["rope"])
+            q, k = cast(Callable[..., tuple[Tensor, Tensor]], base.apply_rope)(q, k, call["rope"])
         return q, k, v
 
 
@@ -100,7 +100,7 @@ class VGGTOmegaAdapter(Adapter):
     def targets(self, model: nn.Module) -> list[str]:
         return [join_path(path, f"inter_frame_blocks.{i}.attn")
                 for path, aggregator in find_submodules(model, _is_aggregator)
-                for i, kind in enumerate(aggregator.inter_frame_attention_types) if kind == "global"]
+                for i, kind in enumerate(cast(Sequence[str], aggregator.inter_frame_attention_types)) if kind == "global"]
 
     def spec(self, model: nn.Module, path: str, module: nn.Module) -> AttentionSpec:
         return _SPEC

@@ -13,7 +13,7 @@ than ``min_tokens``) calls it, so its output is the original's whatever the spec
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -65,7 +65,7 @@ class PrimeAttention(nn.Module):
         self.router = HeadRouter(num_heads, head_dim, c.router_hidden, c.query)
         self.surrogate = SurrogateAttention(num_heads, head_dim, c.surrogate_hidden, c.dropout, c.context, c.residual,
                                             c.surrogate)
-        weight = base.qkv.weight
+        weight = cast(nn.Linear, base.qkv).weight  # spec.check: an nn.Linear
         self.router.to(device=weight.device, dtype=weight.dtype)
         self.surrogate.to(device=weight.device, dtype=weight.dtype)
         self.policy: Policy = ExactPolicy()

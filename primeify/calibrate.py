@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -26,6 +26,9 @@ from torch import Tensor, nn
 from .compare import add_counts, heads_per_mode, run_under
 from .evaluate.metrics import depth_metrics, pose_metrics
 from .surgery import apply_thresholds, min_tokens_set_to, policy_set, prime_layers
+
+if TYPE_CHECKING:
+    from .adapters import Adapter
 
 __all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "thresholds_for", "calibrate_thresholds",
            "explore", "choose", "format_tradeoff"]
@@ -63,7 +66,7 @@ def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Te
     with policy_set(model, "exact", observe=True), min_tokens_set_to(layers, 0):
         for images in batches:
             forward(model, images.to(device))
-            found += [layer.last_saliency.flatten().float().cpu() for layer in layers]
+            found += [cast(Tensor, layer.last_saliency).flatten().float().cpu() for layer in layers]  # observed
     return torch.cat(found).sort().values
 
 
@@ -86,7 +89,7 @@ def calibrate_thresholds(model: nn.Module, forward: Callable, batches: Iterable[
 
 
 @torch.no_grad()
-def explore(adapter: Any, model: nn.Module, samples: Sequence[Tensor], mean_fraction: float,
+def explore(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], mean_fraction: float,
             candidates: Sequence[float] = CANDIDATES) -> list[dict[str, Any]]:
     """One row per candidate exact share: thresholds, the routed mix, fidelity to the teacher, seconds."""
     s = collect_saliencies(model, adapter.forward, (images[None] for images in samples))
@@ -100,7 +103,8 @@ def explore(adapter: Any, model: nn.Module, samples: Sequence[Tensor], mean_frac
     for fraction in candidates:
         tau = thresholds_for(s, fraction, mean_fraction, units)
         apply_thresholds(model, *tau)
-        totals, aucs, rels, began = {}, [], [], time.perf_counter()
+        totals: dict[str, dict[str, int]] = {}
+        aucs, rels, began = [], [], time.perf_counter()
         for images, truth in zip(samples, teacher):
             H, W = images.shape[-2:]
             prime = run_under(adapter.forward, model, images[None], "routed")

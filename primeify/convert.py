@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from accelerate import PartialState
-from torch import nn
-from torch.utils.data import Dataset, Subset
+from torch import Tensor, nn
+from torch.utils.data import Subset
 
 from . import export
 from .calibrate import calibrate_thresholds, choose, explore
@@ -27,14 +27,18 @@ from .runs import RUN_RECORD, RunFolder, refuse_changes
 from .surgery import apply_thresholds, prime_layers, set_policy, wrap
 from .teachers.source import resolve_teacher
 
+if TYPE_CHECKING:
+    from .adapters import Adapter, SurgeryAdapter
+    from .data import SizedDataset
+
 __all__ = ["convert", "format_summary", "build_datasets", "size_problem", "held_out_split", "held_out_report"]
 
 RUN_FILES = ("recipe.yaml", RUN_RECORD, "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
 RESULTS = ("summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME)  # only a completed run has them
 
 
-def build_datasets(adapter: Any, data: dict[str, Any], seed: int,
-                   log: Callable[[str], None] = print) -> tuple[Dataset, Dataset | None, list[str]]:
+def build_datasets(adapter: Adapter, data: dict[str, Any], seed: int,
+                   log: Callable[[str], None] = print) -> tuple[SizedDataset, SizedDataset | None, list[str]]:
     """(train, held-out, skipped files) from the recipe's ``data`` section; held-out scenes are never trained on."""
     if data["source"] == "synthetic":
         from .data.synthetic import SyntheticScenes
@@ -52,7 +56,7 @@ def build_datasets(adapter: Any, data: dict[str, Any], seed: int,
     return Subset(full, train_idx), Subset(full, val_idx) if val_idx else None, [str(p) for p in full.skipped]
 
 
-def size_problem(adapter: Any, height: int, width: int) -> str | None:
+def size_problem(adapter: Adapter, height: int, width: int) -> str | None:
     """Why ``adapter``'s preprocessing cannot take a ``height`` x ``width`` image, or None if it can."""
     p = adapter.patch_size
     try:
@@ -92,13 +96,13 @@ def held_out_split(samples: Sequence[tuple[int, Sequence[int]]], count: int,
     return [i for i in range(len(samples)) if i not in val and not frames & set(samples[i][1])], val
 
 
-def _batches(dataset: Dataset, batch_size: int) -> Any:
+def _batches(dataset: SizedDataset, batch_size: int) -> Iterator[Tensor]:
     for start in range(0, len(dataset), batch_size):
         yield torch.stack([dataset[i]["images"] for i in range(start, min(len(dataset), start + batch_size))])
 
 
 @torch.no_grad()
-def held_out_report(model: nn.Module, forward: Callable, dataset: Dataset, batch_size: int) -> dict[str, Any]:
+def held_out_report(model: nn.Module, forward: Callable, dataset: SizedDataset, batch_size: int) -> dict[str, Any]:
     """Routing mix per layer and output fidelity (routed vs exact) on held-out samples."""
     device = next(model.parameters()).device
     totals: dict[str, dict[str, int]] = {}
@@ -132,7 +136,7 @@ def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | No
     return wanted
 
 
-def _teacher(folder: RunFolder, saved: dict[str, Any] | None, adapter: Any, weights: str | Path | None,
+def _teacher(folder: RunFolder, saved: dict[str, Any] | None, adapter: SurgeryAdapter, weights: str | Path | None,
              seed: int) -> tuple[nn.Module, dict[str, Any]]:
     """The model to distil; on --resume (``saved``: the run's teacher record) the one the run started from
     (another --weights is refused)."""
@@ -168,6 +172,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     cfg = _recipe(folder, mode, backbone, recipe, extra, demo)
     seed = cfg["distill"]["seed"]
     model, teacher = _teacher(folder, record.get("teacher"), adapter, weights, seed)
+    adapter = cast("Adapter", adapter)  # resolve_teacher has refused a surgery-only backbone
     if demo:
         log(f"DEMONSTRATION: {teacher['description']}, on synthetic scenes (pass --weights and --data for a real run)")
     else:
@@ -200,7 +205,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     return summary
 
 
-def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset, val: Dataset | None,
+def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: SizedDataset, val: SizedDataset | None,
             folder: RunFolder, summary: dict[str, Any], *, resume: bool, began: float,
             log: Callable[[str], None]) -> None:
     """Wrap, train both stages, then (on the main process) choose the thresholds and export; results go into
@@ -211,9 +216,10 @@ def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset,
 
     from .distill.trainer import Distiller
 
+    # convert() has refused calibrated thresholds and fidelity floors without held-out samples (val).
     def before_stage(stage: str) -> None:  # stage 2 trains its soft gates at the thresholds that will be exported
         if stage == "stage2" and export_cfg["thresholds"] == "calibrate":
-            tau = calibrate_thresholds(model, adapter.forward, _batches(val, cfg["data"]["batch_size"]),
+            tau = calibrate_thresholds(model, adapter.forward, _batches(cast("SizedDataset", val), cfg["data"]["batch_size"]),
                                        export_cfg["exact_fraction"], export_cfg["mean_fraction"])
             apply_thresholds(model, *tau)
 
@@ -226,7 +232,8 @@ def _distil(adapter: Any, model: nn.Module, cfg: dict[str, Any], train: Dataset,
         return
     floors = {k: export_cfg[f"max_{k}"] for k in ("auc_drop", "abs_rel") if export_cfg[f"max_{k}"] is not None}
     if floors:  # the fidelity floor needs the trained surrogates: chosen after stage 2, on the held-out samples
-        rows = explore(adapter, model, [val[i]["images"] for i in range(len(val))], export_cfg["mean_fraction"])
+        held = cast("SizedDataset", val)
+        rows = explore(adapter, model, [held[i]["images"] for i in range(len(held))], export_cfg["mean_fraction"])
         chosen, reachable = choose(rows, floors)
         apply_thresholds(model, chosen["tau_low"], chosen["tau_high"])
         summary["calibration"] = {"targets": floors, "reachable": reachable, "chosen": chosen, "explored": rows}

@@ -15,7 +15,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from safetensors import SafetensorError
@@ -54,10 +54,10 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     ``tuned_base`` adds base weights that distillation tuned (``<target>.base.qkv.weight``, ...), while the
     model holds the original ones: the fingerprint is of the original weights, which the artifact loads onto.
     """
-    from .surgery import prime_layers
+    from .surgery import WrapState, prime_layers
 
     layers = prime_layers(model, required=True)
-    state = model.primeify_state
+    state = cast(WrapState, model.primeify_state)
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     tensors = {f"{p}.{name}": t.detach().to("cpu").contiguous()
@@ -190,13 +190,13 @@ def read_artifact(path: str | Path) -> Artifact:
 
 def load(model: nn.Module, path: str | Path) -> nn.Module:
     """Bring an artifact back: wraps a plain model, or loads into an already wrapped one."""
-    from .surgery import prime_layers, set_policy, wrap
+    from .surgery import WrapState, prime_layers, set_policy, wrap
 
     layers = prime_layers(model)
     if not layers:
         return wrap(model, artifact=path)
     artifact = read_artifact(path)
-    artifact.check_against(model, model.primeify_state.backbone, layers)
+    artifact.check_against(model, cast(WrapState, model.primeify_state).backbone, layers)
     artifact.load_into(layers)
     return set_policy(model, "routed")
 

@@ -25,13 +25,13 @@ def inspect(model: nn.Module, backbone: str | None = None, *,
             config: PrimeConfig | Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The targets a wrap would replace, their heads and head size, tokens per frame at the
     backbone's default resolution, and the parameters a wrap would add. ``model`` is not changed."""
-    from primeify.adapters import detect_adapter, get_adapter, resolve_targets
+    from primeify.adapters import Adapter, detect_adapter, get_adapter, resolve_targets
 
     config = PrimeConfig.from_any(config)
     adapter = get_adapter(backbone) if backbone is not None else detect_adapter(model)
     adapter.check_model(model)
     paths = resolve_targets(model, config.targets) if config.targets else adapter.targets(model)
-    layers = []
+    layers: list[dict[str, Any]] = []
     for path in paths:
         module = model.get_submodule(path)
         spec = adapter.spec(model, path, module)
@@ -39,8 +39,9 @@ def inspect(model: nn.Module, backbone: str | None = None, *,
         heads, head_dim = spec.num_heads(module), spec.head_dim(module)
         layers.append({"path": path, "class": type(module).__name__, "heads": heads, "head_dim": head_dim,
                        "added_parameters": _added_parameters(heads, head_dim, config)})
-    # A surgery-only adapter (generic) knows no resolution.
-    tokens = adapter.tokens_per_frame() if getattr(adapter, "default_resolution", None) else None
+    resolution, tokens = None, None
+    if isinstance(adapter, Adapter) and adapter.default_resolution:  # a surgery-only adapter (generic) knows none
+        resolution, tokens = list(adapter.default_resolution), adapter.tokens_per_frame()
     base_params = sum(p.numel() for p in model.parameters())
     added = sum(layer["added_parameters"] for layer in layers)
     return {
@@ -49,7 +50,7 @@ def inspect(model: nn.Module, backbone: str | None = None, *,
         "targets": len(layers),
         "layers": layers,
         "heads_total": sum(layer["heads"] for layer in layers),
-        "default_resolution": list(adapter.default_resolution) if tokens is not None else None,
+        "default_resolution": resolution,
         "tokens_per_frame": tokens,
         "base_parameters": base_params,
         "added_parameters": added,

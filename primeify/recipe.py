@@ -139,7 +139,7 @@ def _coerce(value: Any, f: Field, path: str, errors: list[str]) -> Any:
         if not f.nullable and f.default is not None:
             errors.append(f"{path}: must not be null (default {f.default!r})")
         return value
-    kinds = f.kind if isinstance(f.kind, tuple) else (f.kind,)
+    kinds: tuple[type[Any], ...] = f.kind if isinstance(f.kind, tuple) else (f.kind,)
     if float in kinds and isinstance(value, str):
         try:
             value = float(value)  # PyYAML 1.1 reads 1e-4 (no dot) as a string

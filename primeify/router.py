@@ -15,6 +15,7 @@ below decide routing and must not drown in bf16 rounding.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -49,7 +50,7 @@ class HeadRouter(nn.Module):
     ) -> None:
         super().__init__()
         self.num_heads, self.head_dim, self.hidden, self.query = num_heads, head_dim, hidden, query
-        factory = {"device": device, "dtype": dtype}
+        factory: dict[str, Any] = {"device": device, "dtype": dtype}
         # W_h and U_h as separate stacks: (H, d, hidden) each. Two matmuls give contiguous
         # outputs for tanh and sigmoid, which run much slower on strided halves of one tensor.
         self.gate_tanh = nn.Parameter(torch.empty(num_heads, head_dim, hidden, **factory))

@@ -20,7 +20,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from torch import Tensor, nn
 
@@ -54,7 +54,8 @@ class AttentionSpec:
     def check(self, base: nn.Module, path: str = "") -> None:
         """Raise `UnsupportedModuleError` unless ``base`` follows the fused-qkv recipe."""
         where = f" at {path!r}" if path else ""
-        qkv, proj = getattr(base, "qkv", None), getattr(base, "proj", None)
+        qkv: Any = getattr(base, "qkv", None)  # checked to be an nn.Linear below
+        proj = getattr(base, "proj", None)
         problems = []
         if not isinstance(qkv, nn.Linear):
             problems.append(f"`qkv` is {type(qkv).__name__ if qkv is not None else 'missing'}, expected nn.Linear(dim, 3*dim)")
@@ -130,10 +131,10 @@ class AttentionSpec:
 
     # -- the computation -----------------------------------------------------------------------------
     def num_heads(self, base: nn.Module) -> int:
-        return int(base.num_heads)
+        return int(getattr(base, "num_heads"))
 
     def head_dim(self, base: nn.Module) -> int:
-        return base.qkv.in_features // self.num_heads(base)
+        return cast(nn.Linear, base.qkv).in_features // self.num_heads(base)
 
     def scale(self, base: nn.Module) -> float:
         return float(getattr(base, "scale", self.head_dim(base) ** -0.5))
@@ -149,7 +150,7 @@ class AttentionSpec:
         """q, k, v of shape (B, H, N, d), after q/k norm and RoPE, exactly as ``base`` computes them."""
         B, N, C = x.shape
         H = self.num_heads(base)
-        qkv = base.qkv(x).reshape(B, N, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, B, H, N, d)
+        qkv = cast(nn.Module, base.qkv)(x).reshape(B, N, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, B, H, N, d)
         q, k, v = qkv.unbind(0)  # (B, H, N, d) each
         q_norm, k_norm = getattr(base, "q_norm", None), getattr(base, "k_norm", None)
         if q_norm is not None:
@@ -164,7 +165,7 @@ class AttentionSpec:
 
     def project(self, base: nn.Module, y: Tensor) -> Tensor:
         """Output projection of merged heads y (B, N, C)."""
-        y = base.proj(y)
+        y = cast(nn.Module, base.proj)(y)
         drop = getattr(base, "proj_drop", None)
         return drop(y) if drop is not None else y
 

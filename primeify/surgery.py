@@ -98,7 +98,7 @@ def wrap(
         _replace(model, path, prime)
         for param in prime.prime_parameters().values():
             param.requires_grad_(True)
-    model.primeify_state = WrapState(adapter.name, config, flags)
+    setattr(model, "primeify_state", WrapState(adapter.name, config, flags))  # a plain attribute: no Module or Tensor
     if loaded is not None:
         loaded.load_into(primes)
         set_policy(model, "routed")

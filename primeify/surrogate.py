@@ -15,6 +15,7 @@ that matmul is computed once per head instead of once per token.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -59,7 +60,7 @@ class SurrogateAttention(nn.Module):
         super().__init__()
         self.num_heads, self.head_dim, self.hidden = num_heads, head_dim, hidden
         self.context, self.residual, self.kind = context, residual, kind
-        factory = {"device": device, "dtype": dtype}
+        factory: dict[str, Any] = {"device": device, "dtype": dtype}
         # First layers of MLP_gamma and MLP_delta side by side, split by input half [v | C]:
         self.fc1_v = nn.Parameter(torch.empty(num_heads, head_dim, 2 * hidden, **factory))  # (H, d, 2h)
         self.fc1_c = nn.Parameter(torch.empty(num_heads, head_dim, 2 * hidden, **factory))  # (H, d, 2h)
@@ -106,7 +107,7 @@ class SurrogateAttention(nn.Module):
             (P, N, d) surrogate outputs, in v's dtype.
         """
         if self.kind == "linear":
-            return _linear_attention(q, k, v)
+            return _linear_attention(cast(Tensor, q), cast(Tensor, k), v)  # given for this kind (needs_qk)
         out_dtype, dtype = v.dtype, self.fc1_v.dtype
         v = v.to(dtype)
         if self.context == "mean":

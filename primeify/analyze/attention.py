@@ -11,10 +11,13 @@ there. Queries are taken in chunks, so no N x N matrix is held.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
 
 __all__ = ["SELECTIVE_FACTOR", "head_statistics", "attention_structure", "format_attention_structure"]
 
@@ -39,7 +42,7 @@ def head_statistics(q: Tensor, k: Tensor, scale: float, chunk: int = 256) -> dic
 
 
 @torch.no_grad()
-def attention_structure(adapter: Any, model: nn.Module, batches: Iterable[Tensor]) -> dict[str, Any]:
+def attention_structure(adapter: Adapter, model: nn.Module, batches: Iterable[Tensor]) -> dict[str, Any]:
     """Per layer and head, `head_statistics` averaged over ``batches`` of images (B, S, 3, H, W).
 
     Returns ``{"layers": {path: {"max_weight": [...per head], "entropy": [...], "saliency": [...],

@@ -45,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     height, width = args.height, args.width
     if height is None or width is None:  # the backbone's default, a trained teacher's own, or 4 x 4 patches
         if teacher["kind"] == "checkpoint":
+            if adapter.default_resolution is None:
+                raise UsageError(f"--backbone {args.backbone} has no default resolution: pass --height and --width")
             height, width = adapter.default_resolution
         else:
             height, width = teacher.get("resolution") or (4 * adapter.patch_size,) * 2

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from ..adapters import Adapter
+    from ..data import SizedDataset
 
 __all__ = ["UsageError", "floats", "ints", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
            "with_matching_truth", "model_arguments", "run_arguments"]
@@ -40,17 +46,17 @@ def min_tokens_arg(text: str) -> str:
     return text
 
 
-def adapter_for(args: argparse.Namespace) -> Any:
+def adapter_for(args: argparse.Namespace) -> Adapter:
     """The backbone's adapter; with ``--preset``, a DA3 adapter that builds checkpoints of that preset."""
     from ..adapters import get_adapter
 
-    try:
-        return get_adapter(args.backbone, preset=args.preset)
+    try:  # main's _check_inputs has refused a surgery-only backbone
+        return cast("Adapter", get_adapter(args.backbone, preset=args.preset))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
 
-def teacher_for(adapter: object, weights: str | None, artifact: str | None) -> tuple[object, dict]:
+def teacher_for(adapter: Adapter, weights: str | None, artifact: str | None) -> tuple[nn.Module, dict[str, Any]]:
     """The model to work on and its record: --weights, else the teacher an artifact was distilled from, else the
     backbone's shipped trained teacher (or its tiny random configuration)."""
     from ..teachers.source import resolve_teacher
@@ -63,8 +69,9 @@ def teacher_for(adapter: object, weights: str | None, artifact: str | None) -> t
     return resolve_teacher(adapter, weights, record=record)
 
 
-def samples_for_args(args: argparse.Namespace, adapter: object, teacher: dict) -> list[dict]:
+def samples_for_args(args: argparse.Namespace, adapter: Adapter, teacher: dict) -> list[dict]:
     """``args.samples`` samples of ``args.views`` views: from --data, else held-out synthetic scenes."""
+    dataset: SizedDataset
     if args.data:
         from ..data.folders import ImageSequences
 
@@ -78,7 +85,8 @@ def samples_for_args(args: argparse.Namespace, adapter: object, teacher: dict) -
         p = adapter.patch_size
         default = teacher.get("resolution") or (4 * p, 4 * p)  # a trained teacher's own, else 4 x 4 patches
         size = (args.height or default[0], args.width or default[1])
-        dataset = SyntheticScenes(args.samples, args.views, *(max(p, round(v / p) * p) for v in size), seed=args.seed)
+        height, width = (max(p, round(v / p) * p) for v in size)
+        dataset = SyntheticScenes(args.samples, args.views, height, width, seed=args.seed)
     return [dataset[i] for i in range(min(args.samples, len(dataset)))]
 
 

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for, with_matching_truth
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
 
 __all__ = ["add_parser", "run"]
 
 
-def _eval_teacher(args: argparse.Namespace, adapter: object) -> int:
+def _eval_teacher(args: argparse.Namespace, adapter: Adapter) -> int:
     """`eval` without an artifact: the trained teacher itself on its held-out scenes, against trivial baselines."""
     from ..teachers.card import read_card, shipped_teacher_dir
     from ..teachers.evaluate import evaluate_teacher, format_teacher_table

@@ -230,7 +230,8 @@ class ImageSequences(Dataset):
         return found
 
     def _folder_scene(self, folder: Path, name: str) -> _Scene:
-        frames, sizes = [], set()
+        frames: list[tuple[Path, int | None]] = []
+        sizes = set()
         for path in _listdir(folder, IMAGE_EXTENSIONS):
             found = self._checked(path)
             if found is not None:
@@ -311,7 +312,8 @@ class ImageSequences(Dataset):
         if len({tuple(x.shape) for x in images}) == 1:
             return self.preprocess(torch.stack(images)) if self.preprocess else torch.stack(images)
         frames = [self.preprocess(x[None])[0] if self.preprocess else x for x in images]
-        return torch.stack([resize(x, tuple(frames[0].shape[-2:])) for x in frames])
+        height, width = frames[0].shape[-2:]
+        return torch.stack([resize(x, (height, width)) for x in frames])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         scene_index, indices = self.samples[index]

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -313,7 +314,7 @@ class SyntheticScenes(Dataset):
     def __len__(self) -> int:
         return self.num_scenes
 
-    def __getitem__(self, index: int) -> dict[str, Tensor | str]:
+    def __getitem__(self, index: int) -> dict[str, Any]:
         if not -self.num_scenes <= index < self.num_scenes:
             raise IndexError(f"scene {index} out of range for {self.num_scenes} scenes")
         index %= self.num_scenes
@@ -322,6 +323,6 @@ class SyntheticScenes(Dataset):
         g = torch.Generator().manual_seed(state)
         scene = sample_scene(g, self.spheres, self.boxes)
         intrinsics, extrinsics = sample_cameras(g, self.views, self.height, self.width, self.fov, self.sweep)
-        out: dict[str, Tensor | str] = dict(render(scene, intrinsics, extrinsics, self.height, self.width))
+        out: dict[str, Any] = dict(render(scene, intrinsics, extrinsics, self.height, self.width))
         out.update(intrinsics=intrinsics, extrinsics=extrinsics, scene_id=f"synthetic/{self.seed}/{index}")
         return out

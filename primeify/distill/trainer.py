@@ -29,11 +29,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor, nn
-from torch.utils.data import Dataset
 
 from ..attention import PrimeAttention
 from ..dropout import derive_seed
@@ -49,6 +48,9 @@ from .checkpoint import (
 )
 from .schedule import warmup_cosine
 from .stage1 import Stage1Policy
+
+if TYPE_CHECKING:
+    from ..data import SizedDataset
 
 __all__ = ["Distiller", "StageSummary", "ResumePoint", "STAGES"]
 
@@ -111,7 +113,7 @@ class Distiller:
         accelerator: an `accelerate.Accelerator`; one is made (mixed precision per the recipe) if None.
     """
 
-    def __init__(self, model: nn.Module, forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], dataset: Dataset,
+    def __init__(self, model: nn.Module, forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], dataset: SizedDataset,
                  distill: dict[str, Any], out_dir: str | Path, *, batch_size: int = 1, accelerator: Any = None) -> None:
         if not prime_layers(model):
             raise ValueError("Distiller needs a wrapped model: call primeify.wrap(model) first")
@@ -164,8 +166,9 @@ class Distiller:
     def _stage1_loss(self, model: nn.Module, layers: dict[str, PrimeAttention],
                      images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         self.forward_fn(model, images)
-        router = torch.stack([layer.policy.losses["router"] for layer in layers.values()]).mean()
-        latent = torch.stack([layer.policy.losses["latent"] for layer in layers.values()]).mean()
+        policies = [cast(Stage1Policy, layer.policy) for layer in layers.values()]  # set by _set_up
+        router = torch.stack([policy.losses["router"] for policy in policies]).mean()
+        latent = torch.stack([policy.losses["latent"] for policy in policies]).mean()
         return router + latent, {"router": router.detach(), "latent": latent.detach()}
 
     def _stage2_loss(self, model: nn.Module, layers: dict[str, PrimeAttention],
@@ -189,7 +192,7 @@ class Distiller:
         if target in ("layers", "both"):
             # each layer ran once in the teacher pass, then once in the student pass
             terms["layers"] = torch.stack([_normalised_mse(outs[1], outs[0]) for outs in captured.values()]).mean()
-        loss = sum(terms.values())
+        loss = cast(Tensor, sum(terms.values()))  # the recipe's target names at least one term
         return loss, {k: v.detach() for k, v in terms.items()}
 
     def _stage2_modes(self, layers: dict[str, PrimeAttention]) -> tuple[str, ...]:
@@ -292,8 +295,9 @@ class Distiller:
         for p in params:
             p.requires_grad_(True)
         # Every weight distillation trains, in every checkpoint: stage 2 freezes the routers stage 1 trained.
-        saved = {**{f"{path}.{n}": p for path, layer in layers.items() for n, p in layer.prime_parameters().items()},
-                 **self.projections()}
+        saved: dict[str, Tensor] = {
+            **{f"{path}.{n}": p for path, layer in layers.items() for n, p in layer.prime_parameters().items()},
+            **self.projections()}
         total = self.stage_steps(stage)
         optimizer = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         schedule = warmup_cosine(optimizer, cfg["warmup_steps"], total)
@@ -313,11 +317,12 @@ class Distiller:
         run, acc = self._set_up(stage), self.accelerator
         start, history, seconds = 0, [], 0.0
         if point is not None:  # resuming inside this stage (or at its start, after the previous one finished)
+            tensors = cast(dict[str, Any], loaded)  # loaded with the point
             if point.stage_step:
-                run.optimizer.load_state_dict(loaded["optimizer"])
-                run.schedule.load_state_dict(point.scheduler)
-            if loaded["rng"] is not None:
-                set_rng_state(loaded["rng"])
+                run.optimizer.load_state_dict(tensors["optimizer"])
+                run.schedule.load_state_dict(cast(dict[str, Any], point.scheduler))  # every checkpoint saves it
+            if tensors["rng"] is not None:
+                set_rng_state(tensors["rng"])
             start, history, seconds = point.stage_step, point.history, point.seconds
             self._truncate_log(point.global_step)
         offset = self._stage_offset(stage)

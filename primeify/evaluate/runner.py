@@ -15,7 +15,7 @@ function), the Prime model the ``routed`` one, on the same samples. Reported, av
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -23,6 +23,9 @@ from torch import Tensor, nn
 from ..compare import add_counts, heads_per_mode, output_errors, run_under
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
 
 __all__ = ["evaluate", "format_evaluation"]
 
@@ -48,7 +51,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(adapter: Any, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame", icp: int = 0,
+def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame", icp: int = 0,
              device: str = "cpu", progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Evaluate a wrapped model (its routers trained) sample by sample (each ``images`` (S, 3, H, W))."""
     layer_rows: dict[str, list[dict[str, float]]] = {path: [] for path in prime_layers(model)}

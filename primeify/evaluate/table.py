@@ -18,7 +18,7 @@ are scored on every ``point_stride``-th pixel in each direction to bound the nea
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -27,6 +27,9 @@ from ..compare import heads_per_mode, run_under
 from ..policy import BINARY, MODE_NAMES
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
 
 __all__ = ["ROWS", "fidelity_table", "format_fidelity_table"]
 
@@ -49,7 +52,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def fidelity_table(adapter: Any, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
+def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
                    point_stride: int = 4, device: str = "cpu") -> dict[str, Any]:
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
     (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known)."""

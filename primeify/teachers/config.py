@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import yaml
 from torch import nn
@@ -30,7 +30,7 @@ _MODEL = {
         "depth": Field(int, 6, minimum=1),  # frame/global block pairs
         "camera_trunk_depth": Field(int, 1, minimum=1),
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
-        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem")),  # conv_stem: see primeify.twins.stem
+        "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
     },
     "pi3": {
         "embed_dim": Field(int, 192, minimum=8),
@@ -39,10 +39,12 @@ _MODEL = {
         "encoder_depth": Field(int, 2, minimum=1),
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
-        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem")),
+        "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),
     },
 }
 
+# Correspondence supervision of global attention (`primeify.teachers.matching`); 0 turns it off.
+_MATCH = {"match": Field(float, 0.5, minimum=0.0), "match_heads": Field(int, 1, minimum=1)}
 
 _LOSS = {
     "vggt": {
@@ -53,12 +55,14 @@ _LOSS = {
         "gradient": Field(float, 0.1, minimum=0.0),
         "conf_alpha": Field(float, 0.2, minimum=0.0),
         "log_depth": Field(bool, True),  # regress log depth: relative errors, as AbsRel counts them
+        **_MATCH,
     },
     "pi3": {
         "camera": Field(float, 5.0, minimum=0.0),  # relative-pose errors are small numbers: weigh them up
         "points": Field(float, 1.0, minimum=0.0),  # local points, scale-aligned
         "conf": Field(float, 0.1, minimum=0.0),
         "gradient": Field(float, 1.0, minimum=0.0),
+        **_MATCH,
     },
 }
 
@@ -132,7 +136,7 @@ def load_teacher_config(path: str | Path, backbone: str | None = None, overrides
     found = raw.get("backbone")
     if backbone is not None and found not in (None, backbone):
         raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], str(path))
-    return teacher_config(backbone or found, overrides, raw, str(path))
+    return teacher_config(cast(str, backbone or found), overrides, raw, str(path))  # teacher_config refuses a non-name
 
 
 def dump_teacher_config(cfg: dict[str, Any], path: str | Path) -> None:
@@ -149,10 +153,11 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
     if cfg["backbone"] == "vggt":
         from ..twins.vggt import VGGT
 
-        model: nn.Module = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
-                                num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
-                                camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"])
-        model.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
+        vggt = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
+                    num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
+                    camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"])
+        vggt.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
+        model: nn.Module = vggt
     else:
         from ..twins.pi3 import Pi3
 

@@ -12,13 +12,16 @@ that constant depth gives through the true intrinsics from identity cameras.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
 
 from ..data.synthetic import SyntheticScenes
 from ..evaluate.metrics import depth_metrics, pointcloud_metrics, pose_metrics
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
 
 __all__ = ["METRICS", "geometry_scores", "evaluate_teacher", "format_teacher_table"]
 
@@ -59,7 +62,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate_teacher(adapter: Any, model: nn.Module, data: dict[str, Any], views: Sequence[int] = (4, 8, 16),
+def evaluate_teacher(adapter: Adapter, model: nn.Module, data: dict[str, Any], views: Sequence[int] = (4, 8, 16),
                      scenes: int | None = None, device: str = "cpu") -> dict[str, Any]:
     """Teacher and baseline scores per view count on the held-out scenes of ``data`` (a teacher config's section).
 

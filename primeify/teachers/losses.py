@@ -19,6 +19,8 @@ All inputs are batched (B, S, ...); ``valid`` (B, S, H, W) marks pixels with gro
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -111,7 +113,7 @@ def vggt_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dic
         "points": conf_regression(outputs["world_points"].float(), gt["points"], outputs["world_points_conf"].float(),
                                   valid, weights["conf_alpha"], weights["gradient"]),
     }
-    terms["total"] = sum(weights[k] * v for k, v in terms.items())
+    terms["total"] = cast(Tensor, sum(weights[k] * v for k, v in terms.items()))
     return terms
 
 

@@ -12,7 +12,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -78,7 +78,7 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
 def finish_teacher(model: torch.nn.Module, cfg: dict[str, Any], out: Path, training: dict[str, Any],
                    log: Callable[[str], None] = print, views: Sequence[int] = EVAL_VIEWS) -> dict[str, Any]:
     """Store the weights, measure the stored teacher on the held-out scenes, and write its card."""
-    from primeify.adapters import get_adapter
+    from primeify.adapters import Adapter, get_adapter
 
     from ..analyze.attention import attention_structure
     from ..data.synthetic import SyntheticScenes
@@ -87,7 +87,7 @@ def finish_teacher(model: torch.nn.Module, cfg: dict[str, Any], out: Path, train
     began = time.perf_counter()
     save_teacher(model, cfg, out, {"training": training})
     stored, card = load_teacher(out)  # everything below is measured on the float16 weights as shipped
-    adapter = get_adapter(cfg["backbone"])
+    adapter = cast(Adapter, get_adapter(cfg["backbone"]))  # a teacher's backbone (vggt, pi3) is built in
     data = cfg["data"]
     log(f"evaluating {cfg['name']} on {data['held_out_scenes']} held-out scenes at {', '.join(map(str, views))} views")
     card["accuracy"] = evaluate_teacher(adapter, stored, data, views)

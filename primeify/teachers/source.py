@@ -10,17 +10,20 @@ configuration, said to be so. The record (``{"kind", ...}``) goes into an artifa
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from torch import nn
 
 from ..errors import NoBuiltinModelError
 from .card import describe_teacher, is_teacher_dir, load_teacher, shipped_teacher_dir
 
+if TYPE_CHECKING:
+    from primeify.adapters import Adapter, SurgeryAdapter
+
 __all__ = ["resolve_teacher"]
 
 
-def resolve_teacher(adapter: Any, weights: str | Path | None = None, *, seed: int = 0,
+def resolve_teacher(adapter: SurgeryAdapter, weights: str | Path | None = None, *, seed: int = 0,
                     record: dict[str, Any] | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """The model (eval mode) and its record: ``kind`` "trained", "checkpoint" or "random", and a
     ``description`` for logs.
@@ -58,7 +61,7 @@ def resolve_teacher(adapter: Any, weights: str | Path | None = None, *, seed: in
     return _random(adapter, seed)
 
 
-def _shipped(adapter: Any) -> tuple[nn.Module, dict[str, Any]]:
+def _shipped(adapter: Adapter) -> tuple[nn.Module, dict[str, Any]]:
     folder = shipped_teacher_dir(adapter.name)
     if folder is None:
         raise FileNotFoundError(f"this primeify ships no trained {adapter.name} teacher; pass --weights")
@@ -72,7 +75,7 @@ def _trained(card: dict[str, Any]) -> dict[str, Any]:
             "resolution": [data["height"], data["width"]]}
 
 
-def _random(adapter: Any, seed: int) -> tuple[nn.Module, dict[str, Any]]:
+def _random(adapter: Adapter, seed: int) -> tuple[nn.Module, dict[str, Any]]:
     model = adapter.tiny_model(seed).eval()
     return model, {"kind": "random", "tiny_seed": seed,
                    "description": f"tiny random-weight {adapter.name} (no trained teacher ships for it; its outputs "

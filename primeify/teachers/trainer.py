@@ -4,7 +4,9 @@ Every step draws its view count S in [min_views, max_views] and its scenes from 
 step t renders ``SyntheticScenes(seed)[t * batch + i]`` seen by S cameras, so the data never
 repeats, any number of processes that divides the batch sees the same global batch, and a run
 resumed from a checkpoint replays exactly what an uninterrupted one would have seen. AdamW with
-linear warm-up and cosine decay; checkpoints (weights, optimizer, scheduler, RNG) are the
+linear warm-up and cosine decay. With ``loss.match`` > 0, the first ``loss.match_heads`` heads of
+every global layer are also trained towards the true correspondences (`primeify.teachers.matching`).
+Checkpoints (weights, optimizer, scheduler, RNG) are the
 distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step.
 """
 
@@ -13,11 +15,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
 
+from ..adapters import Adapter, get_adapter
 from ..adapters.common import flatten_outputs
 from ..data.synthetic import SyntheticScenes
 from ..distill.checkpoint import (
@@ -30,6 +33,7 @@ from ..distill.checkpoint import (
 )
 from ..distill.schedule import warmup_cosine
 from .losses import pi3_loss, vggt_loss
+from .matching import AttentionTaps, patch_correspondences
 
 __all__ = ["TeacherTrainer", "views_for_step", "training_batch"]
 
@@ -73,7 +77,17 @@ class TeacherTrainer:
         self.local = batch // world
         self.raw_model = model
         self.loss_fn = _LOSSES[cfg["backbone"]]
+        self.adapter = cast(Adapter, get_adapter(cfg["backbone"]))  # a teacher's backbone (vggt, pi3) is built in
         self.log_file = self.out_dir / "log.jsonl"
+
+    def _taps(self) -> AttentionTaps | None:
+        """Hooks on the global attention layers for the correspondence loss (None without one)."""
+        if not self.cfg["loss"]["match"]:
+            return None
+        adapter, model = self.adapter, self.raw_model
+        modules = [(model.get_submodule(path), adapter.spec(model, path, model.get_submodule(path)))
+                   for path in adapter.targets(model)]
+        return AttentionTaps(modules, self.cfg["loss"]["match_heads"], adapter.special_tokens)
 
     def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
         """Train to ``train.steps`` (from the latest checkpoint when ``resume``); returns a summary."""
@@ -103,12 +117,17 @@ class TeacherTrainer:
         began = time.perf_counter() - seconds
         rank = acc.process_index
         bar = Progress(t["steps"], start, f"teacher {self.cfg['name']}", disable=not acc.is_main_process)
+        taps = self._taps()
         for step in range(start, t["steps"]):
             batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local))
             batch = {k: v.to(acc.device) for k, v in batch.items()}
             with acc.autocast():
                 outputs = flatten_outputs(model(batch["images"]))
                 terms = self.loss_fn(outputs, batch, self.cfg["loss"])
+                if taps is not None:
+                    match = taps.loss(patch_correspondences(batch, self.adapter.patch_size))
+                    total = terms.pop("total") + self.cfg["loss"]["match"] * match
+                    terms = {**terms, "match": match, "total": total}
             acc.backward(terms["total"])
             bad = float(not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params))
             if acc.num_processes > 1:  # every process skips the same steps
@@ -141,6 +160,8 @@ class TeacherTrainer:
             if on_step is not None:
                 on_step(step + 1)
         bar.close()
+        if taps is not None:
+            taps.remove()
         self.raw_model.eval()
         losses = {k: sum(h[k] for h in history) / len(history) for k in history[-1]} if history else {}
         return {"steps": t["steps"], "seconds": time.perf_counter() - began, "skipped_steps": skipped,

@@ -205,11 +205,12 @@ class DinoVisionTransformer(nn.Module):
     def __init__(self, patch_size: int, embed_dim: int, depth: int, num_heads: int,
                  num_register_tokens: int = 4, patch_embed: str = "conv") -> None:
         super().__init__()
-        if patch_embed not in ("conv", "conv_stem"):
-            raise ValueError(f"unknown patch_embed {patch_embed!r}; choose 'conv' or 'conv_stem'")
+        if patch_embed not in ("conv", "conv_stem", "conv_stem_pos"):
+            raise ValueError(f"unknown patch_embed {patch_embed!r}; choose 'conv', 'conv_stem' or 'conv_stem_pos'")
         self.patch_size = patch_size
         self.num_register_tokens = num_register_tokens
-        self.patch_embed = PatchEmbed(patch_size, embed_dim) if patch_embed == "conv" else ConvStem(patch_size, embed_dim)
+        self.patch_embed = (PatchEmbed(patch_size, embed_dim) if patch_embed == "conv"
+                            else ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos"))
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.register_tokens = nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim))
         self.blocks = nn.ModuleList([Block(embed_dim, num_heads) for _ in range(depth)])
@@ -287,6 +288,9 @@ class CameraHead(nn.Module):
 
 class Pi3(nn.Module):
     """Top model: ``encoder`` -> ``decoder`` (frame/global by parity) -> point / conf / camera heads."""
+
+    image_mean: Tensor
+    image_std: Tensor
 
     def __init__(self, pos_type: str = "rope100", decoder_size: str = "large", *, embed_dim: int = 1024,
                  num_heads: int = 16, dec_depth: int = 36, enc_depth: int = 24, head_depth: int = 5,

@@ -168,7 +168,8 @@ class Attention(nn.Module):
 class MemEffAttention(Attention):
     """The encoder's attention subclass (upstream: xFormers path, falls back to ``Attention``)."""
 
-    def forward(self, x: Tensor, attn_bias: Tensor | None = None, pos: Tensor | None = None) -> Tensor:
+    # upstream's signature: attn_bias comes before pos
+    def forward(self, x: Tensor, attn_bias: Tensor | None = None, pos: Tensor | None = None) -> Tensor:  # type: ignore[override]
         if attn_bias is not None or pos is not None:
             raise ValueError("MemEffAttention twin supports neither attn_bias nor pos")
         return super().forward(x)
@@ -240,6 +241,9 @@ def slice_expand_and_flatten(token: Tensor, B: int, S: int) -> Tensor:
 class Aggregator(nn.Module):
     """Alternating frame / global attention over ``[camera, registers, patches]`` tokens of each frame."""
 
+    _resnet_mean: Tensor
+    _resnet_std: Tensor
+
     def __init__(self, img_size: int = 518, patch_size: int = 14, embed_dim: int = 1024, depth: int = 24,
                  num_heads: int = 16, mlp_ratio: float = 4.0, num_register_tokens: int = 4,
                  qkv_bias: bool = True, proj_bias: bool = True, ffn_bias: bool = True,
@@ -247,8 +251,8 @@ class Aggregator(nn.Module):
                  aa_block_size: int = 1, qk_norm: bool = True, rope_freq: int = 100,
                  init_values: float = 0.01) -> None:
         super().__init__()
-        if patch_embed == "conv_stem":  # the trained teachers' encoder (`primeify.twins.stem`)
-            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim)
+        if patch_embed.startswith("conv_stem"):  # the trained teachers' encoder (`primeify.twins.stem`)
+            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos")
         elif "conv" in patch_embed:
             self.patch_embed = PatchEmbed(img_size, patch_size, 3, embed_dim)
         elif patch_embed in _DINO_DIMS:
@@ -292,7 +296,7 @@ class Aggregator(nn.Module):
         tokens = torch.cat([slice_expand_and_flatten(self.camera_token, B, S),
                             slice_expand_and_flatten(self.register_token, B, S), patches], dim=1)
         pos = None
-        if self.rope is not None:
+        if self.position_getter is not None:  # with the RoPE
             pos = self.position_getter(B * S, H // self.patch_size, W // self.patch_size, images.device) + 1
             special = torch.zeros(B * S, self.patch_start_idx, 2, dtype=pos.dtype, device=pos.device)
             pos = torch.cat([special, pos], dim=1)

@@ -23,8 +23,8 @@ keys and numerics. Simplified: ``DenseHead`` is a per-patch linear decoder, no t
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Optional
+from collections.abc import Callable, Sequence
+from typing import Any, Optional, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -33,10 +33,13 @@ from torch import Tensor, nn
 _RESNET_MEAN = (0.485, 0.456, 0.406)
 _RESNET_STD = (0.229, 0.224, 0.225)
 Rope = Optional[tuple[Tensor, Tensor]]
+_ModuleT = TypeVar("_ModuleT", bound=nn.Module)
 
 
 class LinearKMaskedBias(nn.Linear):
     """Linear (dim -> 3*dim) whose bias is multiplied by ``bias_mask`` (1 for q and v rows, 0 for k)."""
+
+    bias_mask: Tensor
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -117,7 +120,7 @@ class SelfAttention(nn.Module):
         C = self.qkv.in_features
         q, k, v = qkv.reshape(B, N, 3, self.num_heads, C // self.num_heads).unbind(2)
         q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-        if self.use_qk_norm:
+        if self.q_norm is not None and self.k_norm is not None:  # use_qk_norm
             q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = self.apply_rope(q, k, rope)
@@ -156,6 +159,8 @@ class SelfAttentionBlock(nn.Module):
 class RopePositionEmbedding(nn.Module):
     """Axial RoPE tables: coords (i+0.5)/norm -> [-1, 1], angles 2*pi*c/period, layout [h | w] tiled twice."""
 
+    periods: Tensor
+
     def __init__(self, embed_dim: int, *, num_heads: int, base: float = 100.0, normalize_coords: str = "separate",
                  dtype: torch.dtype | None = None) -> None:
         super().__init__()
@@ -171,7 +176,7 @@ class RopePositionEmbedding(nn.Module):
         self.periods.data = self.base ** (2 * torch.arange(n, dtype=self.dtype) / (self.D_head // 2))
 
     def forward(self, *, H: int, W: int) -> tuple[Tensor, Tensor]:
-        dd = {"device": self.periods.device, "dtype": self.dtype}
+        dd: dict[str, Any] = {"device": self.periods.device, "dtype": self.dtype}
         norm = {"max": (max(H, W),) * 2, "min": (min(H, W),) * 2, "separate": (H, W)}[self.normalize_coords]
         ch, cw = torch.arange(0.5, H, **dd) / norm[0], torch.arange(0.5, W, **dd) / norm[1]
         coords = torch.stack(torch.meshgrid(ch, cw, indexing="ij"), dim=-1).flatten(0, 1) * 2.0 - 1.0
@@ -239,6 +244,9 @@ def slice_expand_and_flatten(token: Tensor, B: int, S: int) -> Tensor:
 
 class Aggregator(nn.Module):
     """Frame blocks (with RoPE) alternating with inter-frame blocks (global or register-only, no RoPE)."""
+
+    _resnet_mean: Tensor
+    _resnet_std: Tensor
 
     def __init__(self, patch_size: int = 16, embed_dim: int = 1024, depth: int = 24, num_heads: int = 16,
                  mlp_ratio: float = 4.0, num_register_tokens: int = 16,
@@ -333,9 +341,10 @@ class DenseHead(nn.Module):
         B, S, _, H, W = images.shape
         feats = []
         for proj, i in zip(self.projects, self.intermediate_layer_idx):
-            if aggregated_tokens_list[i] is None:
+            tokens = aggregated_tokens_list[i]
+            if tokens is None:
                 raise ValueError(f"Aggregator did not cache layer {i}, which DenseHead needs.")
-            feats.append(proj(self.norm(aggregated_tokens_list[i][:, :, patch_token_start:].float())))
+            feats.append(proj(self.norm(tokens[:, :, patch_token_start:].float())))
         h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
         out = self.decoder(sum(feats)).reshape(B * S, h, w, -1).permute(0, 3, 1, 2)
         out = F.pixel_shuffle(out, p).reshape(B, S, 2, h * p, w * p)
@@ -382,7 +391,7 @@ class VGGTOmega(nn.Module):
         return out
 
 
-def reset_uninitialized(model: nn.Module) -> nn.Module:
+def reset_uninitialized(model: _ModuleT) -> _ModuleT:
     """Reset every ``LayerScale`` and set every ``bias_mask`` to 1 with 0 on the K third (in place).
 
     Classes are matched by name, so this also resets an upstream ``vggt_omega`` model.
@@ -390,9 +399,9 @@ def reset_uninitialized(model: nn.Module) -> nn.Module:
     with torch.no_grad():
         for mod in model.modules():
             if type(mod).__name__ == "LayerScale" and hasattr(mod, "reset_parameters"):
-                mod.reset_parameters()
-            mask = getattr(mod, "bias_mask", None) if isinstance(mod, nn.Linear) else None
-            if mask is not None:
+                cast(Callable[[], None], mod.reset_parameters)()  # a method, found by name
+            mask = getattr(mod, "bias_mask", None)
+            if isinstance(mod, nn.Linear) and mask is not None:
                 o = mod.out_features
                 mask.fill_(1.0)
                 mask[o // 3: 2 * o // 3] = 0.0
