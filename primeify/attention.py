@@ -12,14 +12,13 @@ than ``min_tokens``) calls it, so its output is the original's whatever the spec
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .config import PrimeConfig
+from .config import PrimeConfig, check_thresholds
 from .dropout import derive_seed
 from .errors import NonFiniteInputError
 from .policy import (
@@ -32,6 +31,7 @@ from .policy import (
     Policy,
     RoutedPolicy,
     SoftPolicy,
+    Thresholds,
 )
 from .router import HeadRouter
 from .spec import AttentionSpec
@@ -48,15 +48,17 @@ class PrimeAttention(nn.Module):
     Args:
         base: the original attention module; kept as ``self.base`` and never modified.
         spec: how ``base`` is called and how it computes q, k, v and its output.
-        config: router and surrogate hyperparameters and the default thresholds.
+        config: the build config (frozen: layers may share one): router and surrogate hyperparameters, and
+            the initial runtime settings (thresholds, ``min_tokens``), which then live on the layer.
         path: the module's path in its model, for error messages and reports.
     """
 
     def __init__(self, base: nn.Module, spec: AttentionSpec, config: PrimeConfig | None = None, *, path: str = "") -> None:
         super().__init__()
         spec.check(base, path)
-        # A copy per layer: thresholds are frozen per layer at export.
-        self.config = dataclasses.replace(config) if config is not None else PrimeConfig()
+        self.config = config if config is not None else PrimeConfig()
+        # The runtime settings' only home (the config validated them); changed through set_thresholds/set_min_tokens.
+        self._tau_low, self._tau_high, self._min_tokens = self.config.tau_low, self.config.tau_high, self.config.min_tokens
         self.spec, self.path = spec, path
         self.base = base
         num_heads, head_dim = spec.num_heads(base), spec.head_dim(base)
@@ -95,10 +97,57 @@ class PrimeAttention(nn.Module):
     def num_heads(self) -> int:
         return self.router.num_heads
 
+    # -- runtime settings --------------------------------------------------------------------------
+    @property
+    def tau_low(self) -> float:
+        """Saliency at or below which a head is mean-pooled, unless the policy has its own."""
+        return self._tau_low
+
+    @property
+    def tau_high(self) -> float:
+        """Saliency at or above which a head runs exact attention, unless the policy has its own."""
+        return self._tau_high
+
+    @property
+    def thresholds(self) -> Thresholds:
+        """(tau_low, tau_high): what ``routed`` and ``soft`` policies without thresholds of their own route at."""
+        return self._tau_low, self._tau_high
+
+    @property
+    def min_tokens(self) -> int:
+        """Below this many tokens the ``routed`` and ``fixed`` policies run the original attention."""
+        return self._min_tokens
+
+    def set_thresholds(self, tau_low: float, tau_high: float) -> None:
+        """Route at (``tau_low``, ``tau_high``) from the next forward on.
+
+        Args:
+            tau_low: saliency at or below which a head is mean-pooled, in the config's saliency units.
+            tau_high: saliency at or above which a head runs exact attention.
+
+        Raises:
+            ValueError: the pair is invalid in the layer's saliency units; nothing has changed.
+        """
+        check_thresholds(tau_low, tau_high, self.config.saliency)
+        self._tau_low, self._tau_high = tau_low, tau_high
+
+    def set_min_tokens(self, value: int) -> None:
+        """Run the original attention below ``value`` tokens from the next forward on.
+
+        Args:
+            value: the token count from which routing runs (0: always).
+
+        Raises:
+            ValueError: ``value`` is negative; nothing has changed.
+        """
+        if value < 0:
+            raise ValueError(f"min_tokens must be >= 0, got {value}")
+        self._min_tokens = value
+
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        short = N < self.config.min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
+        short = N < self._min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
             if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
@@ -121,10 +170,11 @@ class PrimeAttention(nn.Module):
             self._check_finite(x, s)
             s = self._saliency(s, N)
             if isinstance(self.policy, SoftPolicy):
-                y = self._soft(q, k, v, r, self.policy.weights(s))
-                modes = self.policy.assign(s)
+                y = self._soft(q, k, v, r, self.policy.weights(s, self.thresholds))
+                modes = self.policy.assign(s, self.thresholds)
             else:
-                modes = self.policy.assign(s)
+                modes = (self.policy.assign(s, self.thresholds) if isinstance(self.policy, RoutedPolicy)
+                         else self.policy.assign(s))
                 y = self._routed(q, k, v, r, modes)
             self._record(modes, s)
         return self.spec.project(self.base, y.reshape(B, N, C))

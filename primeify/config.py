@@ -27,13 +27,18 @@ def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "ab
         bound = " <= 1 (absolute saliencies are probabilities)" if saliency == "absolute" else ""
         raise ValueError(
             f"routing thresholds need 0 <= tau_low < tau_high{bound}, got tau_low={tau_low}, "
-            f"tau_high={tau_high}; the paper's defaults are tau_low=0.01, tau_high=0.2 (absolute)"
+            f"tau_high={tau_high}; the paper's defaults are tau_low={PrimeConfig.tau_low}, "
+            f"tau_high={PrimeConfig.tau_high} (absolute)"
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class PrimeConfig:
-    """What `primeify.wrap` builds into every target.
+    """What `primeify.wrap` builds into every target: frozen, so that layers may share one.
+
+    ``tau_low``, ``tau_high`` and ``min_tokens`` are the initial values of each layer's runtime settings;
+    after wrapping they live on the layers (`PrimeAttention.set_thresholds`, `PrimeAttention.set_min_tokens`,
+    `primeify.apply_thresholds`).
 
     Args:
         router_hidden: hidden size of each head's gated attention pooling (paper: 64).
@@ -89,7 +94,7 @@ class PrimeConfig:
             if value < low or (high is not None and value > high):
                 raise ValueError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
         if isinstance(self.targets, str):
-            self.targets = [self.targets]
+            object.__setattr__(self, "targets", [self.targets])  # frozen: set once, before anyone sees it
 
     @classmethod
     def from_any(cls, config: "PrimeConfig | Mapping[str, Any] | None") -> "PrimeConfig":

@@ -240,7 +240,7 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
         if not reachable:
             log(f"WARNING: no explored point meets {floors}; exported the closest (exact share "
                 f"{chosen['mix']['exact']:.3f}); see summary.json")
-    first = next(iter(prime_layers(model).values())).config  # one global pair: fixed, or calibrated
+    first = next(iter(prime_layers(model).values()))  # one global pair: fixed, or calibrated
     summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": first.tau_low, "tau_high": first.tau_high}
     if val is not None:
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])

@@ -69,9 +69,9 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         tensors[key] = value.detach().to("cpu").contiguous()
     thresholds = {}
     for p, layer in layers.items():
-        policy = (layer.policy if isinstance(layer.policy, RoutedPolicy)
-                  else RoutedPolicy(layer.config.tau_low, layer.config.tau_high))
-        thresholds[p] = {"tau_low": policy.tau_low, "tau_high": policy.tau_high}
+        # the layer's, or those a routed policy set with its own overrides them with
+        tau = layer.policy.routing_thresholds(layer.thresholds) if isinstance(layer.policy, RoutedPolicy) else layer.thresholds
+        thresholds[p] = {"tau_low": tau[0], "tau_high": tau[1]}
     from . import __version__
 
     meta = {
@@ -157,8 +157,7 @@ class Artifact:
             for p, layer in layers.items():
                 for name, param in layer.prime_parameters().items():
                     param.copy_(self.tensors[f"{p}.{name}"])
-                layer.config.tau_low = self.thresholds[p]["tau_low"]
-                layer.config.tau_high = self.thresholds[p]["tau_high"]
+                layer.set_thresholds(self.thresholds[p]["tau_low"], self.thresholds[p]["tau_high"])  # read_artifact checked them
 
 
 def read_artifact(path: str | Path) -> Artifact:
@@ -177,6 +176,8 @@ def read_artifact(path: str | Path) -> Artifact:
         config = PrimeConfig.from_any({"saliency": "absolute", **meta["config"]})  # older artifacts: absolute
         artifact = Artifact(folder, meta["backbone"], list(meta["targets"]), config, dict(meta["thresholds"]),
                             meta["base_fingerprint"], {}, dict(meta.get("summary") or {}), list(meta.get("tuned_base", [])))
+        for target in artifact.targets:  # checked here: loading sets them on the layers after the weights
+            check_thresholds(artifact.thresholds[target]["tau_low"], artifact.thresholds[target]["tau_high"], config.saliency)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ArtifactError):
             raise

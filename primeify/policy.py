@@ -8,12 +8,16 @@
 - ``fixed``: each sample's heads ranked by saliency and split in given proportions, for
   benchmarks and calibration while routers are untrained.
 
+``routed`` and ``soft`` without thresholds of their own (the default) follow those of the layer
+they run in, which it passes to ``assign``/``weights`` at every forward (`PrimeAttention.set_thresholds`).
+
 A `LayerPolicy` computes the layer itself from its q, k, v: distillation's stage 1
 (`primeify.distill.stage1.Stage1Policy`) is one, set by the trainer as a policy object.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -40,6 +44,7 @@ __all__ = [
     "Mode",
     "Policy",
     "POLICY_NAMES",
+    "Thresholds",
     "make_policy",
     "split_counts",
 ]
@@ -77,29 +82,74 @@ def _check_modes(modes: tuple[str, ...], allowed: tuple[tuple[str, ...], ...]) -
     return modes
 
 
+Thresholds = tuple[float, float]  # (tau_low, tau_high), in the saliency units of the layer's config
+
+
 @dataclass(frozen=True)
-class RoutedPolicy:
+class _ThresholdPolicy:
+    """A policy that routes at thresholds: its own where given, else those of the layer it runs in.
+
+    Args:
+        tau_low: an override of the layer's ``tau_low``; None: the layer's (`PrimeAttention.set_thresholds`).
+        tau_high: an override of the layer's ``tau_high``; None: the layer's.
+    """
+
+    tau_low: float | None = None
+    tau_high: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.tau_low is not None and self.tau_high is not None:
+            check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
+
+    def routing_thresholds(self, thresholds: Thresholds | None = None) -> Thresholds:
+        """The (tau_low, tau_high) this policy routes at: its own where set, else ``thresholds``.
+
+        Args:
+            thresholds: the layer's (tau_low, tau_high); may be left out when the policy has both of its own.
+
+        Raises:
+            ValueError: a threshold is neither the policy's nor given, or the pair they make is invalid.
+        """
+        if self.tau_low is not None and self.tau_high is not None:
+            return self.tau_low, self.tau_high
+        if thresholds is None:
+            raise ValueError(
+                f"{type(self).__name__}(tau_low={self.tau_low}, tau_high={self.tau_high}) has no thresholds of its own: "
+                "pass the layer's, thresholds=(tau_low, tau_high), or give the policy both"
+            )
+        low = thresholds[0] if self.tau_low is None else self.tau_low
+        high = thresholds[1] if self.tau_high is None else self.tau_high
+        check_thresholds(low, high, saliency=None)  # a one-sided override may cross the layer's other threshold
+        return low, high
+
+
+@dataclass(frozen=True)
+class RoutedPolicy(_ThresholdPolicy):
     """``modes=BINARY`` routes every head below ``tau_high`` to mean pooling (no surrogate)."""
 
-    tau_low: float = 0.01
-    tau_high: float = 0.2
     modes: tuple[str, ...] = ALL_MODES
     name: ClassVar[str] = "routed"
 
     def __post_init__(self) -> None:
-        check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
+        super().__post_init__()
         object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, BINARY)))
 
-    def assign(self, saliency: Tensor) -> Tensor:
-        """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation."""
+    def assign(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
+        """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation.
+
+        Args:
+            saliency: (B, H) saliencies in the layer's units.
+            thresholds: the layer's (tau_low, tau_high), used where the policy has none of its own.
+        """
+        tau_low, tau_high = self.routing_thresholds(thresholds)
         modes = torch.full_like(saliency, SURROGATE if "surrogate" in self.modes else MEAN, dtype=torch.long)
-        modes[saliency >= self.tau_high] = EXACT
-        modes[saliency <= self.tau_low] = MEAN
+        modes[saliency >= tau_high] = EXACT
+        modes[saliency <= tau_low] = MEAN
         return modes
 
 
 @dataclass(frozen=True)
-class SoftPolicy:
+class SoftPolicy(_ThresholdPolicy):
     """Differentiable routing for training.
 
     With u = log s, each head's output is ``w_mean * mean + w_sur * surrogate + w_exact * exact``:
@@ -116,33 +166,37 @@ class SoftPolicy:
     only mean pooling and exact attention, ``w_mean = 1 - w_exact``.
     """
 
-    tau_low: float = 0.01
-    tau_high: float = 0.2
-    temperature: float = 0.5
+    temperature: float = PrimeConfig.soft_temperature
     modes: tuple[str, ...] = ALL_MODES
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
-        check_thresholds(self.tau_low, self.tau_high, saliency=None)  # units: the layer's config
+        super().__post_init__()
         if self.temperature <= 0:
             raise ValueError(f"soft temperature must be > 0, got {self.temperature}")
         object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, PAPER_STAGE2, BINARY)))
 
-    def weights(self, saliency: Tensor) -> Tensor:
-        """Mixture weights (B, H, 3) in mode order (mean, surrogate, exact)."""
+    def weights(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
+        """Mixture weights (B, H, 3) in mode order (mean, surrogate, exact).
+
+        Args:
+            saliency: (B, H) saliencies in the layer's units.
+            thresholds: the layer's (tau_low, tau_high), used where the policy has none of its own.
+        """
+        tau_low, tau_high = self.routing_thresholds(thresholds)
         u = saliency.clamp_min(1e-12).log()
-        w_exact = torch.sigmoid((u - math.log(self.tau_high)) / self.temperature)
+        w_exact = torch.sigmoid((u - math.log(tau_high)) / self.temperature)
         if self.modes == PAPER_STAGE2:
             w_mean = torch.zeros_like(w_exact)
         elif self.modes == BINARY:
             w_mean = 1.0 - w_exact
         else:
-            w_mean = torch.sigmoid((math.log(max(self.tau_low, 1e-12)) - u) / self.temperature)
+            w_mean = torch.sigmoid((math.log(max(tau_low, 1e-12)) - u) / self.temperature)
         return torch.stack([w_mean, 1.0 - w_exact - w_mean, w_exact], dim=-1)
 
-    def assign(self, saliency: Tensor) -> Tensor:
-        """The dominant mode of each head, for routing reports."""
-        return self.weights(saliency).argmax(dim=-1)
+    def assign(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
+        """The dominant mode of each head, for routing reports (arguments as `weights`)."""
+        return self.weights(saliency, thresholds).argmax(dim=-1)
 
 
 def split_counts(num_heads: int, fractions: tuple[float, float, float]) -> tuple[int, int, int]:
@@ -209,22 +263,29 @@ POLICY_NAMES = tuple(_POLICIES)
 
 
 def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwargs: Any) -> Policy:
-    """Build a policy by name; thresholds and temperature default to the layer's config."""
+    """Build a policy by name; its options are its dataclass fields.
+
+    Args:
+        policy: a name of `POLICY_NAMES`, or a policy object (returned as it is).
+        config: the layer's build config: the routing's modes and the soft temperature unless given. Thresholds
+            are not taken from it: a policy without its own routes at the layer's (`PrimeAttention.set_thresholds`).
+        **kwargs: fields of the policy's class (e.g. ``fractions`` of ``fixed``, ``tau_low`` to override the layer's).
+    """
     if not isinstance(policy, str):
         if kwargs:
             raise TypeError("pass keyword arguments with a policy name, not with a policy object")
         return policy
     if policy not in _POLICIES:
         raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
-    config = config or PrimeConfig()
-    defaults: dict[str, Any] = {}
-    if policy in ("routed", "soft"):
-        defaults = {"tau_low": config.tau_low, "tau_high": config.tau_high,
-                    "modes": BINARY if config.routing == "binary" else ALL_MODES}
-    if policy == "soft":
-        defaults["temperature"] = config.soft_temperature
-    allowed = set(defaults) | {"fixed": {"fractions", "order", "seed"}, "exact": {"observe"}}.get(policy, set())
-    unknown = sorted(set(kwargs) - allowed)
+    cls = _POLICIES[policy]
+    allowed = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(kwargs) - set(allowed))
     if unknown:
-        raise TypeError(f"policy {policy!r} takes {sorted(allowed) or 'no options'}, got unknown {unknown}")
-    return _POLICIES[policy](**{**defaults, **kwargs})
+        raise TypeError(f"policy {policy!r} takes {allowed}, got unknown {unknown}")
+    return cls(**{**_config_defaults(allowed, config or PrimeConfig()), **kwargs})
+
+
+def _config_defaults(fields: list[str], config: PrimeConfig) -> dict[str, Any]:
+    """The values of a policy's ``fields`` that the build config decides (it never changes after wrapping)."""
+    defaults = {"modes": BINARY if config.routing == "binary" else ALL_MODES, "temperature": config.soft_temperature}
+    return {name: value for name, value in defaults.items() if name in fields}

@@ -111,7 +111,7 @@ SCHEMA: dict[str, Any] = {
                    "cos_weight": Field(float, 1.0, minimum=0.0)},
         "stage2": {
             **_stage(1, 1e-4),
-            "temperature": Field(float, 0.5, minimum=1e-6),
+            "temperature": Field(float, PrimeConfig.soft_temperature, minimum=BOUNDS["soft_temperature"][0]),
             # the soft mixture: the paper's surrogate + exact (mean pooling added at export), or all three modes
             "mix": Field(str, "surrogate_exact", choices=("surrogate_exact", "all")),
             "target": Field(str, "outputs", choices=("outputs", "layers", "both")),
@@ -200,7 +200,7 @@ def validate_recipe(raw: dict[str, Any], source: str = "recipe", backbones: Sequ
     if fixed and recipe["surgery"]["saliency"] == "relative" and export["tau_high"] <= 1:
         errors.append(f"export.tau_high: {export['tau_high']} is at most uniform attention in relative units (multiples "
                       "of 1/N, so above 1); calibrate (export.thresholds: calibrate), give relative thresholds, or use "
-                      "surgery.saliency: absolute for the paper's 0.01 / 0.2")
+                      f"surgery.saliency: absolute for the paper's {PrimeConfig.tau_low} / {PrimeConfig.tau_high}")
     if recipe["surgery"]["saliency"] == "absolute" and isinstance(export["tau_high"], float) and export["tau_high"] > 1:
         errors.append(f"export.tau_high: {export['tau_high']} is above 1, the largest absolute saliency (a probability); "
                       "use surgery.saliency: relative for thresholds in multiples of uniform attention")

@@ -122,7 +122,8 @@ def unwrap(model: nn.Module) -> nn.Module:
 def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     """Switch every PrimeAttention layer to ``policy`` ("exact", "routed", "soft", "fixed").
 
-    Thresholds and the soft temperature default to each layer's config; ``fixed`` takes
+    ``routed`` and ``soft`` route at each layer's thresholds, also after a later `apply_thresholds`, unless
+    ``tau_low``/``tau_high`` override them; the soft temperature defaults to the layer's config; ``fixed`` takes
     ``fractions=(mean, surrogate, exact)``. All layers are validated before any is switched.
     """
     layers = prime_layers(model, required=True)
@@ -133,15 +134,22 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
 
 
 def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Module:
-    """Give every layer the routing thresholds (``tau_low``, ``tau_high``): the default of its ``routed``
-    and ``soft`` policies from now on (an artifact on disk: `primeify.export.set_thresholds`)."""
+    """Give every layer the routing thresholds (``tau_low``, ``tau_high``): what its ``routed`` and ``soft``
+    policies without thresholds of their own route at from the next forward on, the current policy included
+    (an artifact on disk: `primeify.export.set_thresholds`).
+
+    Args:
+        model: a wrapped model.
+        tau_low: saliency at or below which a head is mean-pooled, in the layers' saliency units.
+        tau_high: saliency at or above which a head runs exact attention.
+    """
     from .config import check_thresholds
 
     layers = prime_layers(model, required=True).values()
     for layer in layers:  # every layer checked before any changes
         check_thresholds(tau_low, tau_high, layer.config.saliency)
     for layer in layers:
-        layer.config.tau_low, layer.config.tau_high = tau_low, tau_high
+        layer.set_thresholds(tau_low, tau_high)
     return model
 
 
@@ -199,14 +207,14 @@ def format_routing_report(rows: list[dict[str, Any]]) -> str:
 def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int) -> Iterator[None]:
     """Temporarily give ``layers`` another ``min_tokens`` gate (0: always route; N + 1: never at N tokens)."""
     layers = list(layers)
-    saved = [layer.config.min_tokens for layer in layers]
+    saved = [layer.min_tokens for layer in layers]
     for layer in layers:
-        layer.config.min_tokens = value
+        layer.set_min_tokens(value)
     try:
         yield
     finally:
         for layer, old in zip(layers, saved):
-            layer.config.min_tokens = old
+            layer.set_min_tokens(old)
 
 
 def _replace(model: nn.Module, path: str, module: nn.Module) -> None:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 import torch
 from helpers import randomize_, ref_exact_head, ref_qkv, ref_router_head, ref_surrogate_head
@@ -205,10 +207,10 @@ def test_short_inputs_run_exact_below_min_tokens():
     prime.policy = FixedPolicy((0.5, 0.25, 0.25))
     with torch.no_grad():
         expected = base(x, pos=pos)
-        prime.config.min_tokens = 25
+        prime.set_min_tokens(25)
         assert_close(prime(x, pos=pos), expected, atol=1e-6, rtol=0)
         assert bool((prime.last_modes == EXACT).all())
-        prime.config.min_tokens = 24
+        prime.set_min_tokens(24)
         assert not torch.allclose(prime(x, pos=pos), expected, atol=1e-4)
 
 
@@ -219,12 +221,42 @@ def test_relative_saliency_is_the_routers_times_tokens_and_survives_a_doubled_se
     with torch.no_grad():
         prime(x)
         absolute = prime.last_saliency.clone()
-        prime.config.saliency = "relative"
+        prime.config = dataclasses.replace(prime.config, saliency="relative")
         prime(x)
         assert_close(prime.last_saliency, absolute * x.shape[1])
         relative = prime.last_saliency.clone()
         prime(torch.cat([x, x], dim=1))  # every token twice: each attention weight halves
         assert_close(prime.last_saliency, relative, rtol=1e-5, atol=1e-5)  # relative: unchanged
-        prime.config.saliency = "absolute"
+        prime.config = dataclasses.replace(prime.config, saliency="absolute")
         prime(torch.cat([x, x], dim=1))
         assert_close(prime.last_saliency, absolute / 2, rtol=1e-5, atol=1e-6)  # absolute: halved
+
+
+def test_the_layer_owns_its_runtime_settings_and_checks_them_before_changing():
+    _, prime = make_layer()
+    with pytest.raises(ValueError, match="absolute saliencies are probabilities"):
+        prime.set_thresholds(2.0, 40.0)  # the layer's units: absolute
+    with pytest.raises(ValueError, match="min_tokens must be >= 0"):
+        prime.set_min_tokens(-1)
+    assert (prime.thresholds, prime.min_tokens) == ((0.01, 0.2), 0)  # the config's initial values, unchanged
+    with pytest.raises(AttributeError):
+        prime.tau_low = 0.5  # only through set_thresholds, which checks
+    prime.set_thresholds(0.02, 0.3)
+    assert (prime.tau_low, prime.tau_high) == (0.02, 0.3) and prime.config.tau_low == 0.01  # the build config stays
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        prime.config.tau_low = 0.02
+
+
+def test_a_policy_without_thresholds_follows_the_layers():
+    _, prime = make_layer()
+    x, pos = inputs(2)
+    prime.policy = RoutedPolicy()
+    with torch.no_grad():
+        prime(x, pos=pos)
+        saliency = prime.last_saliency
+        prime.set_thresholds(0.0, float(saliency.min()) / 2)  # every head above tau_high: exact
+        prime(x, pos=pos)
+        assert bool((prime.last_modes == EXACT).all())
+        prime.set_thresholds(float(saliency.max()), min(1.0, float(saliency.max()) * 2))  # every head at or below tau_low
+        prime(x, pos=pos)
+        assert bool((prime.last_modes == MEAN).all())

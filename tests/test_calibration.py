@@ -42,8 +42,8 @@ def test_stage2_trains_at_the_thresholds_that_are_exported(tmp_path, monkeypatch
 
     def recording(self, model, layers, images):
         out = original(self, model, layers, images)
-        policy = next(iter(layers.values())).policy
-        seen.append((policy.tau_low, policy.tau_high))
+        layer = next(iter(layers.values()))
+        seen.append(layer.policy.routing_thresholds(layer.thresholds))  # what the soft policy trains at
         return out
 
     monkeypatch.setattr(Distiller, "_stage2_loss", recording)

@@ -44,7 +44,7 @@ def test_the_artifact_loads_back_into_a_fresh_teacher(demo_run):
     assert all(layer.policy.name == "routed" for layer in primeify.prime_layers(model).values())
     meta = json.loads((demo_run / CONFIG_NAME).read_text())
     written = meta["thresholds"]["aggregator.global_blocks.0.attn"]["tau_high"]
-    assert model.aggregator.global_blocks[0].attn.config.tau_high == written
+    assert model.aggregator.global_blocks[0].attn.tau_high == written
     images = torch.rand(1, 2, 3, 28, 28)
     with torch.no_grad():
         out = adapter.forward(model, images)

@@ -28,7 +28,7 @@ def test_thresholds_calibrated_at_4_views_route_16_views(saliency):
     tau = calibrate_thresholds(model, lambda m, x: m(x), (scenes[i]["images"][None] for i in range(2)),
                                exact_fraction=0.1, mean_fraction=0.5)
     for layer in primeify.prime_layers(model).values():
-        layer.config.tau_low, layer.config.tau_high = tau
+        layer.set_thresholds(*tau)
     at_4, at_16 = exact_share(model, 4), exact_share(model, 16)
     if saliency == "relative":  # the stated band: within 0.05 to 0.2 at both lengths
         assert 0.05 <= at_4 <= 0.2 and 0.05 <= at_16 <= 0.2, (at_4, at_16)

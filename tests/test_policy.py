@@ -51,7 +51,7 @@ def test_soft_weights_are_a_distribution_that_hardens_to_routed():
     torch.testing.assert_close(w.sum(-1), torch.ones(1, 3))
     assert bool((w > 0).all())
     sharp = SoftPolicy(0.01, 0.2, temperature=1e-3).weights(s)
-    assert sharp.argmax(-1).tolist() == RoutedPolicy().assign(s).tolist()
+    assert sharp.argmax(-1).tolist() == RoutedPolicy(0.01, 0.2).assign(s).tolist()
     assert float(sharp.max(-1).values.min()) > 0.999
 
 
@@ -62,6 +62,33 @@ def test_the_papers_stage2_mix_has_no_mean_pooling():
     assert bool((both[..., MEAN] == 0).all()) and bool((three[..., MEAN] > 0).all())
     torch.testing.assert_close(both[..., EXACT], three[..., EXACT])  # the exact gate is the same
     torch.testing.assert_close(both.sum(-1), torch.ones(1, 3))
+
+
+def test_a_policy_without_thresholds_routes_at_the_layers_and_an_override_wins():
+    s = torch.tensor([[0.005, 0.05, 0.5]])
+    with pytest.raises(ValueError, match="no thresholds of its own"):
+        RoutedPolicy().assign(s)
+    assert RoutedPolicy().assign(s, thresholds=(0.01, 0.2)).tolist() == [[MEAN, SURROGATE, EXACT]]
+    assert RoutedPolicy().assign(s, thresholds=(0.1, 0.6)).tolist() == [[MEAN, MEAN, SURROGATE]]
+    assert RoutedPolicy(0.01, 0.2).assign(s, thresholds=(0.1, 0.6)).tolist() == [[MEAN, SURROGATE, EXACT]]
+    assert RoutedPolicy(tau_high=0.04).assign(s, thresholds=(0.01, 0.2)).tolist() == [[MEAN, EXACT, EXACT]]
+    with pytest.raises(ValueError, match="tau_low < tau_high"):  # a one-sided override crossing the layer's other
+        RoutedPolicy(tau_low=0.3).assign(s, thresholds=(0.01, 0.2))
+    torch.testing.assert_close(SoftPolicy().weights(s, (0.01, 0.2)), SoftPolicy(0.01, 0.2).weights(s))
+    with pytest.raises(ValueError, match="no thresholds of its own"):
+        SoftPolicy().weights(s)
+
+
+def test_make_policy_takes_the_fields_of_the_policy_and_no_thresholds_from_the_config():
+    from primeify import PrimeConfig
+
+    config = PrimeConfig(tau_low=0.05, tau_high=0.3, soft_temperature=0.7)
+    routed, soft = make_policy("routed", config), make_policy("soft", config)
+    assert (routed.tau_low, routed.tau_high, soft.tau_low, soft.tau_high) == (None,) * 4  # None: the layer's
+    assert soft.temperature == 0.7
+    assert make_policy("routed", config, tau_high=0.4).tau_high == 0.4
+    with pytest.raises(TypeError, match=r"\['tau_low', 'tau_high', 'modes'\], got unknown \['temperature'\]"):
+        make_policy("routed", temperature=1.0)
 
 
 def test_make_policy_errors_name_the_allowed_values():

@@ -202,6 +202,22 @@ def test_apply_thresholds_checks_every_layer_before_changing_any():
     layers = list(primeify.prime_layers(model).values())
     with pytest.raises(ValueError, match="tau_low < tau_high"):
         apply_thresholds(model, 0.3, 0.2)
-    assert all((layer.config.tau_low, layer.config.tau_high) == (0.01, 0.2) for layer in layers)
+    assert all(layer.thresholds == (0.01, 0.2) for layer in layers)
     apply_thresholds(model, 0.02, 0.3)
-    assert all((layer.config.tau_low, layer.config.tau_high) == (0.02, 0.3) for layer in layers)
+    assert all(layer.thresholds == (0.02, 0.3) for layer in layers)
+
+
+def test_apply_thresholds_after_set_policy_changes_the_next_routing():
+    from primeify.surgery import apply_thresholds, mode_counts
+
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), "vggt")
+    primeify.set_policy(model, "routed")
+    images = torch.rand(1, 2, 3, 28, 28, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        apply_thresholds(model, 0.0, 1e-9)  # every saliency above tau_high: every head exact
+        adapter.forward(model, images)
+        assert all(counts["exact"] == sum(counts.values()) for counts in mode_counts(model).values())
+        apply_thresholds(model, 1.0 - 1e-9, 1.0)  # every saliency at or below tau_low: every head mean-pooled
+        adapter.forward(model, images)
+        assert all(counts["mean"] == sum(counts.values()) for counts in mode_counts(model).values())

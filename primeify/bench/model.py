@@ -91,7 +91,7 @@ def bench_model(
     """
     device_t = torch.device(device)
     swap = _Swapper(model)
-    min_tokens = min(layer.config.min_tokens for layer in swap.primes.values())
+    min_tokens = min(layer.min_tokens for layer in swap.primes.values())
     autocast = (torch.autocast(device_t.type, dtype=dtype) if dtype != torch.float32 else contextlib.nullcontext())
     rows = []
     for count in frames:

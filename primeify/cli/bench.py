@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     calibrate = args.min_tokens == "auto"
     if not calibrate:
         for layer in prime_layers(model).values():
-            layer.config.min_tokens = int(args.min_tokens)
+            layer.set_min_tokens(int(args.min_tokens))
     height, width = args.height, args.width
     if height is None or width is None:  # the backbone's default, a trained teacher's own, or 4 x 4 patches
         if teacher["kind"] == "checkpoint":

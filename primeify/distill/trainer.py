@@ -270,7 +270,7 @@ class Distiller:
         self._load_weights(loaded["weights"])
         layers = prime_layers(self.raw_model)
         for path_, (low, high) in point.thresholds.items():  # as they were when it was saved
-            layers[path_].config.tau_low, layers[path_].config.tau_high = low, high
+            layers[path_].set_thresholds(low, high)
         return point, loaded
 
     def _load_weights(self, weights: dict[str, Tensor]) -> None:
@@ -373,7 +373,7 @@ class Distiller:
                     seconds: float, done: list[StageSummary]) -> None:
         point = ResumePoint(run.stage, stage_step, global_step, history, seconds, run.schedule.state_dict(),
                             [vars(d) for d in done],
-                            {p: [la.config.tau_low, la.config.tau_high] for p, la in run.layers.items()})
+                            {p: list(la.thresholds) for p, la in run.layers.items()})
         if stage_step == run.total:  # a finished stage resumes at the start of the next one
             summary = _summarise(run.stage, stage_step, history, seconds)
             point = dataclasses.replace(point, stage=_next_stage(run.stage), stage_step=0, history=[], seconds=0.0,

@@ -30,7 +30,7 @@ _MODEL = {
         "depth": Field(int, 6, minimum=1),  # frame/global block pairs
         "camera_trunk_depth": Field(int, 1, minimum=1),
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
-        "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
+        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
     },
     "pi3": {
         "embed_dim": Field(int, 192, minimum=8),
@@ -39,12 +39,12 @@ _MODEL = {
         "encoder_depth": Field(int, 2, minimum=1),
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
-        "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),
+        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),
     },
 }
 
-# Correspondence supervision of global attention (`primeify.teachers.matching`); 0 turns it off.
-_MATCH = {"match": Field(float, 0.5, minimum=0.0), "match_heads": Field(int, 1, minimum=1)}
+# Correspondence supervision of global attention (`primeify.teachers.matching`); 0: off, as the shipped teachers.
+_MATCH = {"match": Field(float, 0.0, minimum=0.0), "match_heads": Field(int, 1, minimum=1)}
 
 _LOSS = {
     "vggt": {

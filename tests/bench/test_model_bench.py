@@ -76,4 +76,4 @@ def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
     # two layers, 50 ms of sleep each, gone from the re-timed (exact) rows
     assert all(c.prime_s < p.prime_s - 0.05 for c, p in zip(calibrated, plain))
     assert calibrated_min_tokens(calibrated) is None and calibrated_min_tokens(plain) == 9
-    assert all(layer.config.min_tokens == 0 for layer in primeify.prime_layers(model).values())  # gate restored
+    assert all(layer.min_tokens == 0 for layer in primeify.prime_layers(model).values())  # gate restored

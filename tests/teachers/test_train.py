@@ -1,5 +1,7 @@
 """`primeify teacher train` end to end in subprocesses: a run, SIGKILL and resume, two processes, refusals."""
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -90,3 +92,15 @@ def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
 def test_a_second_run_into_the_same_folder_is_refused(reference, capsys):
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(reference[0]), *TINY]) == 2
     assert "already holds a run" in capsys.readouterr().err and (reference[0] / "card.json").is_file()
+
+
+def test_correspondence_supervision_adds_its_term_and_trains_the_global_heads(tmp_path):
+    short = ["train.steps=2", "train.checkpoint_every=2"]
+    train(tmp_path / "plain", *short)
+    train(tmp_path / "match", *short, "loss.match=0.5")
+    rows = [json.loads(line) for line in (tmp_path / "match" / "train" / "log.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["match"]) and r["match"] > 0 for r in rows)
+    assert "match" not in (tmp_path / "plain" / "train" / "log.jsonl").read_text()
+    key = "aggregator.global_blocks.0.attn.qkv.weight"
+    plain, match = final_weights(tmp_path / "plain", 2)[key], final_weights(tmp_path / "match", 2)[key]
+    assert (plain - match).abs().max() > 1e-6
