@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 import importlib
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from primeify.errors import BackboneMismatchError, TargetNotFoundError, WeightsError
 from primeify.spec import AttentionSpec
 
-__all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream"]
+__all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream", "upstream_or_twin"]
 
 
 class SurgeryAdapter:
@@ -76,12 +76,14 @@ class Adapter(SurgeryAdapter):
         patch_size: image patch size in pixels.
         special_tokens: tokens per frame that are not patches (camera, register, cls).
         default_resolution: (height, width) of the backbone's default input, for token counts.
+        sizes: the published configurations `full_model` builds; ``"full"`` is the flagship.
     """
 
     install: str = ""
     patch_size: int = 14
     special_tokens: int = 0
     default_resolution: tuple[int, int] | None = None
+    sizes: tuple[str, ...] = ()
 
     # -- running it ------------------------------------------------------------------------------
     def forward(self, model: nn.Module, images: Tensor) -> dict[str, Tensor]:
@@ -121,6 +123,30 @@ class Adapter(SurgeryAdapter):
     def build(self, weights: str | Path, **kwargs: Any) -> nn.Module:
         """The upstream model loaded from a local checkpoint file or folder."""
         raise NotImplementedError(f"adapter {self.name!r} cannot build from a checkpoint")
+
+    def full_model(self, size: str = "full") -> tuple[nn.Module, str]:
+        """A published configuration with random weights, in eval mode, and a note of what was built.
+
+        For speed and memory only: with the routing mix forced, timing does not depend on the weights,
+        and no checkpoint is needed. Built by the installed upstream package, else by primeify's twin.
+
+        Raises:
+            ValueError: ``size`` is not one of `sizes` (the message lists them).
+        """
+        raise NotImplementedError(f"adapter {self.name!r} has no published sizes to build")
+
+    def check_size(self, size: str) -> None:
+        if size not in self.sizes:
+            raise ValueError(f"{self.name} has no size {size!r}; sizes: {', '.join(self.sizes) or 'none'}")
+
+
+def upstream_or_twin(module: str, cls: str, twin: Callable[[], nn.Module], what: str) -> tuple[nn.Module, str]:
+    """``module.cls()`` of the installed upstream package with random weights, else ``twin()``; and a note saying which."""
+    try:
+        upstream = importlib.import_module(module)
+    except ImportError:
+        return twin().eval(), f"primeify's twin of {what} (upstream {module} is not installed), random weights"
+    return getattr(upstream, cls)().eval(), f"upstream {module}.{cls} ({what}), random weights"
 
 
 def import_upstream(module: str, install: str, backbone: str) -> ModuleType:

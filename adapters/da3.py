@@ -89,6 +89,7 @@ class DA3Adapter(Adapter):
     patch_size = 14
     special_tokens = 1  # cls, overwritten by a camera token at alt_start
     default_resolution = (504, 504)  # 36 x 36 patches + 1 = 1297 tokens
+    sizes = ("full", *GLOBAL_PRESETS)  # "full": da3-large (the giant presets also import upstream's optional evo)
     resolution = 504  # the longest side of upstream's default "upper_bound_resize"
 
     def __init__(self, preset: str | None = None) -> None:
@@ -175,6 +176,18 @@ class DA3Adapter(Adapter):
         with torch.random.fork_rng(devices=[]):  # seeded without touching the caller's RNG
             torch.manual_seed(seed)
             return self._network("da3-small").eval()
+
+    def full_model(self, size: str = "full") -> tuple[nn.Module, str]:
+        self.check_size(size)
+        preset = "da3-large" if size == "full" else size
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            try:
+                model = self._network(preset).eval()
+            except ModuleNotFoundError as exc:  # e.g. the giant presets' 3DGS head imports evo
+                raise ImportError(f"upstream builds {preset} with the package {exc.name!r}, which is not installed: "
+                                  f"pip install {exc.name}") from exc
+        return model, f"upstream depth_anything_3 preset {preset}, random weights"
 
     # Takes no other keyword arguments (the preset fixes the network): narrower than Adapter.build's **kwargs.
     def build(self, weights: str | Path, *, preset: str | None = None) -> nn.Module:  # type: ignore[override]

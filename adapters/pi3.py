@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from primeify.spec import AttentionSpec, BoundCall
 
-from .base import Adapter, import_upstream, load_weights, read_state_dict
+from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
 from .common import find_submodules, flatten_outputs, join_path
 
 __all__ = ["Pi3Adapter", "Pi3AttentionSpec", "PIXEL_LIMIT"]
@@ -88,6 +88,7 @@ class Pi3Adapter(Adapter):
     patch_size = 14
     special_tokens = 5  # registers; the decoder has no camera token
     default_resolution = (504, 504)  # 36 x 36 patches + 5 = 1301 tokens
+    sizes = ("full",)  # Pi3 (ViT-L encoder, 36-block decoder)
 
     # -- the module tree -------------------------------------------------------------------------
     def detect(self, model: nn.Module) -> bool:
@@ -133,6 +134,12 @@ class Pi3Adapter(Adapter):
         from primeify.twins.pi3 import tiny
 
         return tiny(seed=seed)
+
+    def full_model(self, size: str = "full") -> tuple[nn.Module, str]:
+        from primeify.twins.pi3 import Pi3
+
+        self.check_size(size)
+        return upstream_or_twin("pi3.models.pi3", "Pi3", Pi3, "Pi3")
 
     def build(self, weights: str | Path, *, x: bool = False, **kwargs: Any) -> nn.Module:
         """Upstream ``Pi3(**kwargs)`` (or ``Pi3X(**kwargs)``) loaded strictly from a local checkpoint, in eval mode.

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from primeify.data.preprocess import center_crop, resize
 from primeify.spec import AttentionSpec
 
-from .base import Adapter, import_upstream, load_weights, read_state_dict
+from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
 from .common import drop_disabled_heads, find_submodules, flatten_outputs, join_path
 
 __all__ = ["VGGTAdapter"]
@@ -51,6 +51,7 @@ class VGGTAdapter(Adapter):
     special_tokens = 5  # camera + 4 registers
     default_resolution = (392, 518)  # a 4:3 image in crop mode: 28 x 37 patches + 5 = 1041 tokens
     width = 518
+    sizes = ("full",)  # VGGT-1B, the one published size
 
     # -- the module tree -------------------------------------------------------------------------
     def detect(self, model: nn.Module) -> bool:
@@ -95,6 +96,15 @@ class VGGTAdapter(Adapter):
         from primeify.twins.vggt import tiny
 
         return tiny(seed=seed)
+
+    def full_model(self, size: str = "full") -> tuple[nn.Module, str]:
+        from primeify.twins.vggt import VGGT
+
+        self.check_size(size)
+        model, note = upstream_or_twin("vggt.models.vggt", "VGGT", VGGT, "VGGT-1B")
+        if "twin" in note:  # its dense heads are one linear layer per patch: the rest of the model is lighter
+            note += "; the twin's dense heads are lighter than upstream's DPT heads, so attention's share is larger"
+        return model, note
 
     def build(self, weights: str | Path, **kwargs: Any) -> nn.Module:
         """Upstream ``vggt.models.vggt.VGGT(**kwargs)`` loaded strictly from a local checkpoint, in eval mode.

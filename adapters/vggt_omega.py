@@ -27,7 +27,7 @@ from primeify.data.preprocess import center_crop, resize
 from primeify.errors import UninitializedWeightsError
 from primeify.spec import AttentionSpec, BoundCall
 
-from .base import Adapter, import_upstream, load_weights, read_state_dict
+from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
 from .common import drop_disabled_heads, find_submodules, flatten_outputs, join_path
 
 __all__ = ["VGGTOmegaAdapter", "OmegaAttentionSpec"]
@@ -91,6 +91,7 @@ class VGGTOmegaAdapter(Adapter):
     patch_size = 16
     special_tokens = 17  # camera + 16 registers
     default_resolution = (448, 592)  # a 4:3 image, balanced 512: 28 x 37 patches + 17 = 1053 tokens
+    sizes = ("full",)  # VGGT-Omega 1B
     resolution = 512
 
     # -- the module tree -------------------------------------------------------------------------
@@ -152,6 +153,13 @@ class VGGTOmegaAdapter(Adapter):
         from primeify.twins.vggt_omega import tiny
 
         return tiny(seed=seed, reset=True)
+
+    def full_model(self, size: str = "full") -> tuple[nn.Module, str]:
+        from primeify.twins.vggt_omega import VGGTOmega, reset_uninitialized
+
+        self.check_size(size)
+        model, note = upstream_or_twin("vggt_omega.models", "VGGTOmega", VGGTOmega, "VGGT-Omega 1B")
+        return reset_uninitialized(model), note  # upstream leaves bias masks and LayerScales to its checkpoint
 
     def build(self, weights: str | Path, **kwargs: Any) -> nn.Module:
         """Upstream ``vggt_omega.models.VGGTOmega(**kwargs)`` loaded strictly from a local checkpoint, in eval mode.
