@@ -1,11 +1,14 @@
 """`primeify bench`: the full forward pass, original vs Prime, frame count by frame count.
 
-Both run in the same process on the same inputs, alternating repeat by repeat (median after
-warm-up): the original is the wrapped model with its original attention modules swapped back in
-(the very objects `unwrap` would restore), the Prime model the same model with PrimeAttention in
-place. Per frame count: latency, speedup, peak memory, FLOPs and the share of the original's time
-spent in global attention. A frame count that runs out of memory is reported as such; the rows
-already measured are kept.
+Three variants run in the same process on the same inputs, alternating repeat by repeat (median
+after warm-up): the original is the wrapped model with its original attention modules swapped back
+in (the very objects `unwrap` would restore), the Prime model the same model with PrimeAttention in
+place, and the floor the same model with each Prime layer's `FloorAttention` (its q/k/v and exact
+heads only, at the mix Prime used). The floor's speedup is the Amdahl limit of that mix on this model:
+the most any Prime layer could give, with the rest of the model as it is. Per frame count: latency,
+speedup, the limit and the share of it reached, the routing mix, the share of the original's time in
+global attention, peak memory and FLOPs. A frame count that runs out of memory is reported as such;
+the rows already measured are kept.
 """
 
 from __future__ import annotations
@@ -20,10 +23,17 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..surgery import _replace, min_tokens_set_to, prime_layers
+from ..compare import heads_per_mode
+from ..policy import MODE_NAMES
+from ..surgery import _replace, min_tokens_set_to, mode_counts, prime_layers
+from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
 
-__all__ = ["ModelBenchRow", "bench_model", "calibrated_min_tokens", "format_model_bench"]
+__all__ = ["ModelBenchRow", "bench_model", "bench_images", "calibrated_min_tokens", "format_model_bench", "Swapper",
+           "MemoryProbe"]
+
+# Peak memory of one forward of a row's variant ("original" or "prime"), in bytes, or None (`primeify.bench.peak`).
+MemoryProbe = Callable[["ModelBenchRow", str], "int | None"]
 
 
 @dataclass
@@ -33,6 +43,8 @@ class ModelBenchRow:
     routed: bool  # False below the layers' min_tokens: Prime runs exact attention there
     original_s: float | None = None
     prime_s: float | None = None
+    floor_s: float | None = None  # Prime layers swapped for their floors: the limit of this mix
+    mix: tuple[float, float, float] | None = None  # shares of all heads Prime sent to mean / surrogate / exact
     original_peak_bytes: int | None = None
     prime_peak_bytes: int | None = None
     original_flops: int | None = None
@@ -44,21 +56,43 @@ class ModelBenchRow:
     def speedup(self) -> float | None:
         return self.original_s / self.prime_s if self.original_s and self.prime_s else None
 
+    @property
+    def limit(self) -> float | None:
+        """The floor's speedup: the most any Prime layer could give at this mix (Amdahl)."""
+        return self.original_s / self.floor_s if self.original_s and self.floor_s else None
+
+    @property
+    def of_limit(self) -> float | None:
+        """Prime's speedup as a share of the limit."""
+        return self.floor_s / self.prime_s if self.floor_s and self.prime_s else None
+
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "speedup": self.speedup}
+        return {**asdict(self), "speedup": self.speedup, "limit": self.limit, "of_limit": self.of_limit}
 
 
-class _Swapper:
-    """Switch a wrapped model between its original attention modules and PrimeAttention."""
+class Swapper:
+    """Switch a wrapped model between its original attention modules, PrimeAttention and the floors."""
 
     def __init__(self, model: nn.Module) -> None:
         self.model = model
         self.primes = prime_layers(model)
         self.originals = {path: layer.base for path, layer in self.primes.items()}
+        self.floors: dict[str, nn.Module] = {}
+
+    def set_floors(self) -> None:
+        """Floors at the exact-head counts of the Prime layers' last forward."""
+        self.floors = {path: FloorAttention(layer, exact_heads(layer)) for path, layer in self.primes.items()}
 
     def use(self, which: str) -> None:
-        for path, module in (self.originals if which == "original" else self.primes).items():
+        variants: dict[str, dict[str, nn.Module]] = {"original": dict(self.originals), "prime": dict(self.primes),
+                                                     "floor": self.floors}
+        for path, module in variants[which].items():
             _replace(self.model, path, module)
+
+
+def bench_images(frames: int, height: int, width: int, device: torch.device) -> Tensor:
+    """The benchmark's input (1, frames, 3, H, W): uniform noise, the same for a frame count in every process."""
+    return torch.rand(1, frames, 3, height, width, generator=torch.Generator().manual_seed(frames)).to(device)
 
 
 def _is_oom(exc: BaseException) -> bool:
@@ -80,51 +114,63 @@ def bench_model(
     measure_flops: bool = True,
     measure_memory: bool = True,
     calibrate: bool = False,
+    memory_probe: MemoryProbe | None = None,
     log: Callable[[ModelBenchRow], None] | None = None,
 ) -> list[ModelBenchRow]:
-    """Time ``forward(model, images)`` for each frame count, original and Prime alternating.
+    """Time ``forward(model, images)`` for each frame count, original, Prime and floor alternating.
 
     ``model`` is wrapped, with the policy to measure already set (``fixed`` or ``routed``). With
     ``calibrate``, a row where routing is slower than the original is timed again with its layers
     running exact attention (the ``min_tokens`` gate), so that Prime is never slower; `calibrated_min_tokens`
-    then gives the gate these rows imply.
+    then gives the gate these rows imply. Peak memory comes from ``memory_probe`` where given (on the CPU:
+    a fresh process per measurement, `primeify.bench.peak`), else from this process (exact on a GPU).
     """
     device_t = torch.device(device)
-    swap = _Swapper(model)
+    swap = Swapper(model)
     min_tokens = min(layer.min_tokens for layer in swap.primes.values())
     autocast = (torch.autocast(device_t.type, dtype=dtype) if dtype != torch.float32 else contextlib.nullcontext())
     rows = []
     for count in frames:
         tokens = count * tokens_per_frame
         row = ModelBenchRow(count, tokens, tokens >= min_tokens)
-        images = torch.rand(1, count, 3, height, width, generator=torch.Generator().manual_seed(count)).to(device_t)
+        images = bench_images(count, height, width, device_t)
 
         def run(which: str) -> None:
             swap.use(which)
             forward(model, images)
 
-        def timed() -> tuple[float, float]:
-            times: dict[str, list[float]] = {"original": [], "prime": []}
+        def timed() -> None:
+            run("prime")  # the mix the floors copy
+            row.mix = _mix(model)
+            swap.set_floors()
+            times: dict[str, list[float]] = {"original": [], "prime": [], "floor": []}
             for i in range(warmup + repeats):
-                for which in ("original", "prime"):
+                for which in times:
                     _sync(device_t)
                     began = time.perf_counter()
                     run(which)
                     _sync(device_t)
                     if i >= warmup:
                         times[which].append(time.perf_counter() - began)
-            return statistics.median(times["original"]), statistics.median(times["prime"])
+            row.original_s, row.prime_s, row.floor_s = (statistics.median(times[w]) for w in times)
+
+        def extras() -> None:
+            _measure_extras(row, run, forward, model, images, swap, device_t, measure_flops)
+            if measure_memory:
+                probe = memory_probe or (lambda _, which: peak_memory(lambda: run(which), device_t))
+                row.original_peak_bytes, row.prime_peak_bytes = probe(row, "original"), probe(row, "prime")
 
         try:
             with torch.inference_mode(), autocast:
-                row.original_s, row.prime_s = timed()
+                timed()
+                assert row.original_s is not None and row.prime_s is not None  # set by timed()
                 if calibrate and row.routed and row.prime_s > row.original_s:
                     with min_tokens_set_to(swap.primes.values(), tokens + 1):  # routing does not pay here: run exact
                         row.routed = False
-                        row.original_s, row.prime_s = timed()
-                        _measure_extras(row, run, forward, model, images, swap, device_t, measure_memory, measure_flops)
+                        timed()
+                        extras()
                 else:
-                    _measure_extras(row, run, forward, model, images, swap, device_t, measure_memory, measure_flops)
+                    extras()
         except Exception as exc:  # noqa: BLE001 - an out-of-memory row is reported, the others kept
             if not _is_oom(exc):
                 swap.use("prime")
@@ -150,14 +196,19 @@ def calibrated_min_tokens(rows: list[ModelBenchRow]) -> int | None:
     return best
 
 
+def _mix(model: nn.Module) -> tuple[float, float, float]:
+    """Shares of all heads of all layers in each mode, in the last forward."""
+    heads = heads_per_mode(mode_counts(model))
+    total = max(1, sum(heads.values()))
+    mean, surrogate, exact = (heads[m] / total for m in MODE_NAMES)
+    return mean, surrogate, exact
+
+
 def _measure_extras(row: ModelBenchRow, run: Callable[[str], None], forward: Callable, model: nn.Module,
-                    images: Tensor, swap: _Swapper, device: torch.device, memory: bool, flops: bool) -> None:
-    """Attention share, peak memory and FLOPs of one row (each one more forward)."""
+                    images: Tensor, swap: Swapper, device: torch.device, flops: bool) -> None:
+    """Attention share and FLOPs of one row (each one more forward)."""
     swap.use("original")
     row.attention_share = time_inside(lambda: forward(model, images), list(swap.originals.values()), device)
-    if memory:
-        row.original_peak_bytes = peak_memory(lambda: run("original"), device)
-        row.prime_peak_bytes = peak_memory(lambda: run("prime"), device)
     if flops:
         row.original_flops = count_flops(lambda: run("original"))
         row.prime_flops = count_flops(lambda: run("prime"))
@@ -175,13 +226,17 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> 
 
 
 def format_model_bench(rows: list[ModelBenchRow], header: bool = True) -> str:
-    title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'speedup':>8} {'attn share':>10} "
+    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), attention's share."""
+    title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'floor s':>9} {'speedup':>8} {'limit':>7} "
+             f"{'of limit':>8} {'mix m/s/e %':>12} {'attn share':>10} "
              f"{'orig MiB':>9} {'prime MiB':>9} {'orig GFLOP':>11} {'prime GFLOP':>11}  note")
     lines = [title, "-" * len(title)] if header else []
     for r in rows:
         note = r.error or ("" if r.routed else "exact attention (below min_tokens)")
+        mix = "/".join(f"{100 * m:.0f}" for m in r.mix) if r.mix else "-"
         lines.append(f"{r.frames:>6} {r.tokens:>7} {_fmt(r.original_s, '>11.4f')} {_fmt(r.prime_s, '>9.4f')} "
-                     f"{_fmt(r.speedup, '>7.2f', unit='x')} {_fmt(r.attention_share, '>9.1%')} "
+                     f"{_fmt(r.floor_s, '>9.4f')} {_fmt(r.speedup, '>7.2f', unit='x')} {_fmt(r.limit, '>6.2f', unit='x')} "
+                     f"{_fmt(r.of_limit, '>7.0%')} {mix:>12} {_fmt(r.attention_share, '>9.1%')} "
                      f"{_fmt(r.original_peak_bytes, '>9.1f', 2**20)} {_fmt(r.prime_peak_bytes, '>9.1f', 2**20)} "
                      f"{_fmt(r.original_flops, '>11.2f', 1e9)} {_fmt(r.prime_flops, '>11.2f', 1e9)}  {note}")
     return "\n".join(lines)

@@ -6,70 +6,81 @@ import argparse
 import json
 from typing import Any
 
-from .common import UsageError, adapter_for, floats, ints, min_tokens_arg, model_arguments, teacher_for
+from .common import UsageError, floats, ints, min_tokens_arg, model_arguments
 
 __all__ = ["add_parser", "run", "run_layer"]
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """`prepare_bench`'s keyword arguments from the command line (JSON-able: the memory probe gets them too)."""
+    return {"backbone": args.backbone, "weights": args.weights, "artifact": args.artifact, "size": args.size,
+            "preset": args.preset, "fractions": list(args.fractions) if args.fractions else None,
+            "min_tokens": None if args.min_tokens == "auto" else int(args.min_tokens), "without": args.without,
+            "device": args.device, "height": args.height, "width": args.width}
+
+
+def _cpu_memory_probe(settings: dict[str, Any], dtype: str) -> Any:
+    """Peak memory of a row's variant in a fresh process, with that row's gate (routed or not)."""
+    import torch
+
+    from ..bench.peak import peak_in_subprocess
+
+    def probe(row: Any, which: str) -> int | None:
+        gate = settings["min_tokens"] if row.routed else row.tokens + 1
+        return peak_in_subprocess({**settings, "min_tokens": gate}, row.frames, which, dtype,
+                                  threads=torch.get_num_threads())
+
+    return probe
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from .. import prime_layers, set_policy, wrap
     from ..bench import bench_model, format_model_bench
     from ..bench.model import calibrated_min_tokens
+    from ..bench.setup import prepare_bench
 
     if args.backbone is None:
         raise UsageError("bench needs --backbone NAME (or `bench layer` for a single layer)")
-    if (args.artifact is None) == (args.fractions is None):
-        raise UsageError("give exactly one of --artifact DIR (trained routers) or --fractions m,s,e (forced routing mix)")
-    adapter = adapter_for(args)
-    model, teacher = teacher_for(adapter, args.weights, args.artifact)
-    model = model.to(args.device)
-    for name in args.without:  # e.g. MapAnything-style VGGT: point_head,track_head skipped (world points from depth)
-        children = [n for n, _ in model.named_children()]
-        if name not in children:
-            raise UsageError(f"--without {name}: the model has no top-level module of that name; it has {', '.join(children)}")
-        setattr(model, name, None)
-    if args.artifact is not None:
-        wrap(model, args.backbone, artifact=args.artifact)
-        mode = f"routed by the trained routers of {args.artifact}"
-    else:
-        wrap(model, args.backbone)
-        set_policy(model, "fixed", fractions=args.fractions)
-        mode = (f"routing forced to fractions mean/surrogate/exact = {'/'.join(map(str, args.fractions))} "
-                "(--fractions: untrained routers, so speed is meaningful, outputs are not)")
+    if args.size is not None and args.fractions is None:
+        raise UsageError("--size builds random weights, so trained routers cannot apply: force the mix with "
+                         "--fractions m,s,e (e.g. 0.5,0.42,0.08, the paper's)")
+    settings = _settings(args)
+    try:
+        bench = prepare_bench(**settings)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     calibrate = args.min_tokens == "auto"
-    if not calibrate:
-        for layer in prime_layers(model).values():
-            layer.set_min_tokens(int(args.min_tokens))
-    height, width = args.height, args.width
-    if height is None or width is None:  # the backbone's default, a trained teacher's own, or 4 x 4 patches
-        if teacher["kind"] == "checkpoint":
-            if adapter.default_resolution is None:
-                raise UsageError(f"--backbone {args.backbone} has no default resolution: pass --height and --width")
-            height, width = adapter.default_resolution
-        else:
-            height, width = teacher.get("resolution") or (4 * adapter.patch_size,) * 2
     if args.dtype == "auto":
         args.dtype = "bfloat16" if torch.device(args.device).type == "cuda" else "float32"
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
+    cpu = torch.device(args.device).type == "cpu"
+    probe = _cpu_memory_probe(settings, args.dtype) if cpu and not args.no_memory else None
     if not args.json:
-        print(f"{args.backbone} ({teacher['description']}), "
-              f"{height}x{width}, {args.device} {args.dtype}, {torch.get_num_threads()} threads; {mode}")
+        print(f"{args.backbone} ({bench.description}), "
+              f"{bench.height}x{bench.width}, {args.device} {args.dtype}, {torch.get_num_threads()} threads; {bench.mode}")
+        if args.size is not None:
+            print("random weights: outputs are meaningless; with the mix forced, speed does not depend on the weights")
         print(format_model_bench([]), flush=True)
-    rows = bench_model(adapter.forward, model, args.frames, height=height, width=width,
-                       tokens_per_frame=adapter.tokens_per_frame(height, width), warmup=args.warmup, repeats=args.repeats,
-                       device=args.device, dtype=dtype, measure_flops=not args.no_flops, calibrate=calibrate,
+    rows = bench_model(bench.adapter.forward, bench.model, args.frames, height=bench.height, width=bench.width,
+                       tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width), warmup=args.warmup,
+                       repeats=args.repeats, device=args.device, dtype=dtype, measure_flops=not args.no_flops,
+                       measure_memory=not args.no_memory, memory_probe=probe, calibrate=calibrate,
                        log=None if args.json else (lambda row: print(format_model_bench([row], header=False), flush=True)))
     gate = calibrated_min_tokens(rows) if calibrate else int(args.min_tokens)
     if args.json:
-        print(json.dumps({"backbone": args.backbone, "mode": mode, "height": height, "width": width, "device": args.device,
-                          "dtype": args.dtype, "threads": torch.get_num_threads(), "min_tokens": gate,
-                          "min_tokens_calibrated": calibrate, "rows": [r.to_dict() for r in rows]}, indent=2))
-    elif calibrate:
-        print(f"min_tokens calibrated: routing pays from {gate} tokens on (surgery.min_tokens={gate}); rows below "
-              "run exact attention" if gate else "min_tokens calibrated: routing paid at no measured frame count; all "
-              "rows ran exact attention")
+        print(json.dumps({"backbone": args.backbone, "model": bench.description, "mode": bench.mode,
+                          "height": bench.height, "width": bench.width, "device": args.device, "dtype": args.dtype,
+                          "threads": torch.get_num_threads(), "min_tokens": gate, "min_tokens_calibrated": calibrate,
+                          "rows": [r.to_dict() for r in rows]}, indent=2))
+    else:
+        print("limit: the speedup with every Prime layer at its floor (q/k/v, the exact heads, the projection) at the "
+              "mix Prime used; of limit: Prime's share of it" + ("; memory: peak above the weights, one fresh "
+                                                                  "process per figure" if probe else ""))
+        if calibrate:
+            print(f"min_tokens calibrated: routing pays from {gate} tokens on (surgery.min_tokens={gate}); rows below "
+                  "run exact attention" if gate else "min_tokens calibrated: routing paid at no measured frame count; "
+                  "all rows ran exact attention")
     if args.plot:
         from ..plots import plot_latency
 
@@ -113,6 +124,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     model_arguments(bench, backbones, "local checkpoint or teacher folder (default: the artifact's teacher, else "
                     "the shipped trained teacher, else the tiny configuration)", required=False)
     bench.add_argument("--artifact", help="trained artifact from `primeify convert` (routed policy)")
+    bench.add_argument("--size", help="a published configuration with random weights, for speed without a checkpoint: "
+                       "full (every backbone's flagship) or another of the backbone's sizes; needs --fractions")
     bench.add_argument("--fractions", type=lambda t: floats(t, 3), help="force the routing mix mean,surrogate,exact")
     bench.add_argument("--frames", type=ints, default=[2, 4, 8], help="comma-separated frame counts")
     bench.add_argument("--height", type=int)
@@ -126,6 +139,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--dtype", choices=["auto", "float32", "bfloat16"], default="auto",
                        help="auto: bfloat16 autocast on a GPU, float32 on the CPU")
     bench.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one more forward per row)")
+    bench.add_argument("--no-memory", action="store_true",
+                       help="skip peak memory (on the CPU two fresh processes per row, each building the model)")
     bench.add_argument("--without", type=lambda t: [n for n in t.split(",") if n], default=[],
                        help="top-level heads to skip in both models, e.g. point_head,track_head for a MapAnything-style "
                        "VGGT (with --dtype bfloat16 on a GPU: aggregator in bf16, camera and depth heads only)")

@@ -77,3 +77,52 @@ def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
     assert all(c.prime_s < p.prime_s - 0.05 for c, p in zip(calibrated, plain))
     assert calibrated_min_tokens(calibrated) is None and calibrated_min_tokens(plain) == 9
     assert all(layer.min_tokens == 0 for layer in primeify.prime_layers(model).values())  # gate restored
+
+
+def test_the_floor_runs_the_exact_heads_prime_used_and_the_mix_is_reported(monkeypatch):
+    from primeify.bench.floor import FloorAttention
+
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), "vggt")  # 2 layers of 4 heads
+    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
+    calls = []
+    forward = FloorAttention.forward
+    monkeypatch.setattr(FloorAttention, "forward", lambda self, *a, **k: calls.append(self.exact) or forward(self, *a, **k))
+    (row,) = bench_model(adapter.forward, model, [2], height=28, width=28, tokens_per_frame=9, warmup=1, repeats=2,
+                         measure_flops=False, measure_memory=False)
+    assert row.mix == (0.5, 0.25, 0.25)
+    assert calls == [1] * 2 * 3  # one exact head, in both layers, in the warm-up and the two timed passes
+    assert row.limit == pytest.approx(row.original_s / row.floor_s) and row.of_limit == pytest.approx(row.floor_s / row.prime_s)
+    assert isinstance(model.aggregator.global_blocks[0].attn, primeify.PrimeAttention)  # Prime back in place
+    assert "50/25/25" in format_model_bench([row])
+
+
+def test_cpu_peak_memory_is_measured_in_a_fresh_process_and_grows_with_frames():
+    from primeify.bench.peak import peak_in_subprocess
+
+    settings = {"backbone": "vggt", "fractions": [0.5, 0.25, 0.25], "min_tokens": 0}
+    small, large = (peak_in_subprocess(settings, frames, "prime") for frames in (2, 16))
+    assert small is not None and large is not None
+    assert 0 < small < large  # 8 times the tokens: activations and attention grow
+    assert peak_in_subprocess({**settings, "backbone": "nope"}, 2, "prime") is None  # a failed probe gives no figure
+
+
+def test_prepare_bench_refuses_what_cannot_be_measured():
+    from primeify.bench.setup import prepare_bench
+
+    with pytest.raises(ValueError, match="exactly one of"):
+        prepare_bench("vggt")
+    with pytest.raises(ValueError, match="drop --weights and --artifact"):
+        prepare_bench("vggt", size="full", weights="w.pt", fractions=(0.5, 0.42, 0.08))
+    with pytest.raises(ValueError, match="sizes: full"):
+        prepare_bench("vggt", size="huge", fractions=(0.5, 0.42, 0.08))
+    with pytest.raises(ValueError, match="has no top-level module"):
+        prepare_bench("vggt", fractions=(0.5, 0.42, 0.08), without=["track_head_typo"])
+
+
+def test_bench_size_needs_a_forced_mix(capsys):
+    from primeify.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "--backbone", "pi3", "--size", "full"])
+    assert exit_.value.code == 2 and "--fractions" in capsys.readouterr().err
