@@ -40,7 +40,7 @@ def test_bad_usage_exits_2_with_a_message(argv, message, capsys):
 
 def test_bench_model_reports_rows_and_gates_short_inputs(capsys):
     argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "1",
-            "--warmup", "0", "--height", "28", "--width", "28", "--json"]
+            "--warmup", "0", "--height", "28", "--width", "28", "--json", "--no-memory"]
     assert main([*argv, "--min-tokens", "20"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert "forced" in report["mode"]
@@ -72,7 +72,7 @@ def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower
 
     monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
     argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "2",
-            "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json"]
+            "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json", "--no-memory"]
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["min_tokens_calibrated"] and not any(row["routed"] for row in report["rows"])
@@ -83,7 +83,7 @@ def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower
 
 def test_bench_can_skip_heads_in_both_models(capsys):
     argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1", "--repeats", "1",
-            "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json", "--min-tokens", "0"]
+            "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json", "--min-tokens", "0", "--no-memory"]
     assert main([*argv, "--without", "point_head"]) == 0
     assert json.loads(capsys.readouterr().out)["rows"][0]["prime_s"] > 0
     with pytest.raises(SystemExit) as exit_info:

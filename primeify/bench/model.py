@@ -41,6 +41,7 @@ class ModelBenchRow:
     frames: int
     tokens: int  # length of the global-attention sequence
     routed: bool  # False below the layers' min_tokens: Prime runs exact attention there
+    dtype: str = "float32"  # bfloat16: both models under autocast
     original_s: float | None = None
     prime_s: float | None = None
     floor_s: float | None = None  # Prime layers swapped for their floors: the limit of this mix
@@ -132,7 +133,7 @@ def bench_model(
     rows = []
     for count in frames:
         tokens = count * tokens_per_frame
-        row = ModelBenchRow(count, tokens, tokens >= min_tokens)
+        row = ModelBenchRow(count, tokens, tokens >= min_tokens, str(dtype).removeprefix("torch."))
         images = bench_images(count, height, width, device_t)
 
         def run(which: str) -> None:

@@ -33,10 +33,19 @@ def _cpu_memory_probe(settings: dict[str, Any], dtype: str) -> Any:
     return probe
 
 
+def _dtypes(text: str) -> list[str]:
+    names = [t for t in text.split(",") if t]
+    bad = [n for n in names if n not in ("auto", "float32", "bfloat16")]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected auto, float32 or bfloat16 (comma-separated), got {text!r}")
+    return names
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..bench import bench_model, format_model_bench
+    from ..bench.dtype import resolve_dtype
     from ..bench.model import calibrated_min_tokens
     from ..bench.setup import prepare_bench
 
@@ -51,36 +60,42 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     calibrate = args.min_tokens == "auto"
-    if args.dtype == "auto":
-        args.dtype = "bfloat16" if torch.device(args.device).type == "cuda" else "float32"
-    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
     cpu = torch.device(args.device).type == "cpu"
-    probe = _cpu_memory_probe(settings, args.dtype) if cpu and not args.no_memory else None
     if not args.json:
-        print(f"{args.backbone} ({bench.description}), "
-              f"{bench.height}x{bench.width}, {args.device} {args.dtype}, {torch.get_num_threads()} threads; {bench.mode}")
+        print(f"{args.backbone} ({bench.description}), {bench.height}x{bench.width}, {args.device}, "
+              f"{torch.get_num_threads()} threads; {bench.mode}")
         if args.size is not None:
             print("random weights: outputs are meaningless; with the mix forced, speed does not depend on the weights")
-        print(format_model_bench([]), flush=True)
-    rows = bench_model(bench.adapter.forward, bench.model, args.frames, height=bench.height, width=bench.width,
-                       tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width), warmup=args.warmup,
-                       repeats=args.repeats, device=args.device, dtype=dtype, measure_flops=not args.no_flops,
-                       measure_memory=not args.no_memory, memory_probe=probe, calibrate=calibrate,
-                       log=None if args.json else (lambda row: print(format_model_bench([row], header=False), flush=True)))
-    gate = calibrated_min_tokens(rows) if calibrate else int(args.min_tokens)
-    if args.json:
-        print(json.dumps({"backbone": args.backbone, "model": bench.description, "mode": bench.mode,
-                          "height": bench.height, "width": bench.width, "device": args.device, "dtype": args.dtype,
-                          "threads": torch.get_num_threads(), "min_tokens": gate, "min_tokens_calibrated": calibrate,
-                          "rows": [r.to_dict() for r in rows]}, indent=2))
-    else:
-        print("limit: the speedup with every Prime layer at its floor (q/k/v, the exact heads, the projection) at the "
-              "mix Prime used; of limit: Prime's share of it" + ("; memory: peak above the weights, one fresh "
-                                                                  "process per figure" if probe else ""))
-        if calibrate:
+    rows, report = [], []
+    for name in args.dtype:  # e.g. float32,bfloat16: one table each
+        dtype, why = resolve_dtype(name, args.device)
+        dtype_name = str(dtype).removeprefix("torch.")
+        probe = _cpu_memory_probe(settings, dtype_name) if cpu and not args.no_memory else None
+        if not args.json:
+            print(f"\n{dtype_name} ({why})\n{format_model_bench([])}", flush=True)
+        runs = bench_model(bench.adapter.forward, bench.model, args.frames, height=bench.height, width=bench.width,
+                           tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
+                           warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
+                           measure_flops=not args.no_flops, measure_memory=not args.no_memory, memory_probe=probe,
+                           calibrate=calibrate,
+                           log=None if args.json else (lambda row: print(format_model_bench([row], header=False),
+                                                                         flush=True)))
+        gate = calibrated_min_tokens(runs) if calibrate else int(args.min_tokens)
+        rows += runs
+        report.append({"dtype": dtype_name, "why": why, "min_tokens": gate})
+        if not args.json and calibrate:
             print(f"min_tokens calibrated: routing pays from {gate} tokens on (surgery.min_tokens={gate}); rows below "
                   "run exact attention" if gate else "min_tokens calibrated: routing paid at no measured frame count; "
                   "all rows ran exact attention")
+    if args.json:
+        print(json.dumps({"backbone": args.backbone, "model": bench.description, "mode": bench.mode,
+                          "height": bench.height, "width": bench.width, "device": args.device,
+                          "threads": torch.get_num_threads(), "min_tokens_calibrated": calibrate, "dtypes": report,
+                          "rows": [r.to_dict() for r in rows]}, indent=2))
+    else:
+        print("\nlimit: the speedup with every Prime layer at its floor (q/k/v, the exact heads, the projection) at the "
+              "mix Prime used; of limit: Prime's share of it" + ("; memory: peak above the weights, one fresh "
+                                                                  "process per figure" if cpu and not args.no_memory else ""))
     if args.plot:
         from ..plots import plot_latency
 
@@ -136,8 +151,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--warmup", type=int, default=3)
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--device", default="cpu")
-    bench.add_argument("--dtype", choices=["auto", "float32", "bfloat16"], default="auto",
-                       help="auto: bfloat16 autocast on a GPU, float32 on the CPU")
+    bench.add_argument("--dtype", type=_dtypes, default=["auto"],
+                       help="auto, float32 or bfloat16, or several comma-separated (a table each); auto: bfloat16 "
+                       "autocast on a GPU and on CPUs that run it natively (AMX, AVX512-BF16), else float32")
     bench.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one more forward per row)")
     bench.add_argument("--no-memory", action="store_true",
                        help="skip peak memory (on the CPU two fresh processes per row, each building the model)")

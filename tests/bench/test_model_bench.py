@@ -126,3 +126,35 @@ def test_bench_size_needs_a_forced_mix(capsys):
     with pytest.raises(SystemExit) as exit_:
         main(["bench", "--backbone", "pi3", "--size", "full"])
     assert exit_.value.code == 2 and "--fractions" in capsys.readouterr().err
+
+
+def test_auto_dtype_is_bfloat16_only_where_the_hardware_runs_it_natively(monkeypatch):
+    import torch
+
+    from primeify.bench import dtype as dtypes
+
+    amx = "processor\t: 0\nflags\t\t: fpu sse avx512f avx512_bf16 amx_bf16 amx_tile\n"
+    old = "processor\t: 0\nflags\t\t: fpu sse avx2 avx512f\n"
+    assert dtypes.cpu_bf16_support(amx) == "AMX-BF16" and dtypes.cpu_bf16_support(old) is None
+    assert dtypes.cpu_bf16_support("flags : avx512_bf16\n") == "AVX512-BF16"
+    monkeypatch.setattr(dtypes, "cpu_bf16_support", lambda: "AMX-BF16")
+    assert dtypes.resolve_dtype("auto", "cpu") == (torch.bfloat16, "auto: this CPU runs bfloat16 natively (AMX-BF16)")
+    monkeypatch.setattr(dtypes, "cpu_bf16_support", lambda: None)
+    assert dtypes.resolve_dtype("auto", "cpu")[0] == torch.float32
+    assert dtypes.resolve_dtype("bfloat16", "cpu")[0] == torch.bfloat16
+
+
+def test_bench_gives_a_table_per_dtype_with_memory_from_fresh_processes(capsys):
+    import json
+
+    from primeify.cli import main
+
+    argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "2", "--repeats", "1",
+            "--warmup", "0", "--no-flops", "--json", "--min-tokens", "0", "--dtype", "float32,bfloat16"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [d["dtype"] for d in report["dtypes"]] == ["float32", "bfloat16"]
+    assert [r["dtype"] for r in report["rows"]] == ["float32", "bfloat16"]
+    assert all(r["original_peak_bytes"] > 0 and r["prime_peak_bytes"] > 0 for r in report["rows"])
+    # the trained vggt-s has 6 heads: 3 mean, and one of the 0.25 shares rounds up (largest remainder, ties cheaper)
+    assert all(r["mix"] == pytest.approx([3 / 6, 2 / 6, 1 / 6]) and r["floor_s"] > 0 for r in report["rows"])
