@@ -91,6 +91,11 @@ class Adapter(SurgeryAdapter):
         out = model(images)
         return {k: v for k, v in out.items() if isinstance(v, Tensor)}
 
+    def lean_forward(self, model: nn.Module, images: Tensor) -> dict[str, Tensor]:
+        """`forward`, keeping only the intermediate layers the heads read (less memory at long sequences); the
+        same outputs. Backbones whose forward keeps nothing it does not need run `forward` itself."""
+        return self.forward(model, images)
+
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
         """The backbone's predictions in common form, for evaluation: ``depth`` (B, S, H, W) z-depth,
         ``extrinsics`` (B, S, 3, 4) world-to-camera (OpenCV axes), ``points`` (B, S, H, W, 3) world points."""

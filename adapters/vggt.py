@@ -70,11 +70,24 @@ class VGGTAdapter(Adapter):
         """Every output tensor; ``pose_enc_list`` becomes ``pose_enc_list.0`` ... ``pose_enc_list.3``."""
         return flatten_outputs(model(images))
 
+    def lean_forward(self, model: nn.Module, images: Tensor) -> dict[str, Tensor]:
+        """`forward` with only the 5 of 24 aggregator layers the heads read kept (`primeify.adapters.vggt_lean`)."""
+        from .vggt_lean import lean_outputs
+
+        with lean_outputs(model):
+            return self.forward(model, images)
+
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
         from primeify.evaluate import pose_encoding_to_extri_intri
 
-        extrinsics, _ = pose_encoding_to_extri_intri(outputs["pose_enc"], (height, width))
-        return {"depth": outputs["depth"][..., 0], "extrinsics": extrinsics, "points": outputs["world_points"]}
+        extrinsics, intrinsics = pose_encoding_to_extri_intri(outputs["pose_enc"], (height, width))
+        depth = outputs["depth"][..., 0]
+        points = outputs.get("world_points")
+        if points is None:  # camera-and-depth only (the point head dropped, as MapAnything's VGGT): unproject
+            from primeify.evaluate.geometry import points_from_depth
+
+            points = points_from_depth(depth, intrinsics, extrinsics)
+        return {"depth": depth, "extrinsics": extrinsics, "points": points}
 
     # -- images ----------------------------------------------------------------------------------
     def _resized(self, height: int, width: int) -> tuple[int, int]:

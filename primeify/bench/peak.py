@@ -6,7 +6,7 @@ model (`prepare_bench`), resets the kernel's high-water mark, runs one forward a
 the resident set rose above the built model: the memory that forward needs, on top of the weights.
 
     python -m primeify.bench.peak '{"model": {...prepare_bench kwargs...}, "frames": 8, "which": "prime",
-                                    "dtype": "float32"}'
+                                    "dtype": "float32", "lean": false}'
 
 prints one JSON line ``{"peak_bytes": ..., "model_bytes": ...}``.
 """
@@ -29,8 +29,10 @@ def _status(field: str) -> int:
     raise KeyError(field)
 
 
-def measure_peak(model: dict[str, Any], frames: int, which: str, dtype: str = "float32") -> dict[str, int]:
-    """Build the model, then the peak resident memory one forward of ``which`` ("original" or "prime") adds."""
+def measure_peak(model: dict[str, Any], frames: int, which: str, dtype: str = "float32",
+                 lean: bool = False) -> dict[str, int]:
+    """Build the model, then the peak resident memory one forward of ``which`` ("original" or "prime") adds
+    (``lean``: the adapter's `lean_forward`)."""
     import contextlib
 
     import torch
@@ -46,15 +48,17 @@ def measure_peak(model: dict[str, Any], frames: int, which: str, dtype: str = "f
     autocast = torch.autocast("cpu", dtype=cast) if cast is not None else contextlib.nullcontext()
     Path("/proc/self/clear_refs").write_text("5")  # the high-water mark starts again from here
     before = _status("VmRSS")
+    forward = bench.adapter.lean_forward if lean else bench.adapter.forward
     with torch.inference_mode(), autocast:
-        bench.adapter.forward(bench.model, images)
+        forward(bench.model, images)
     return {"peak_bytes": max(0, _status("VmHWM") - before), "model_bytes": before}
 
 
-def peak_in_subprocess(model: dict[str, Any], frames: int, which: str, dtype: str = "float32",
+def peak_in_subprocess(model: dict[str, Any], frames: int, which: str, dtype: str = "float32", lean: bool = False,
                        threads: int | None = None, timeout: float = 3600) -> int | None:
     """`measure_peak` in a fresh Python process; None when the platform cannot tell (no /proc) or it failed."""
-    payload = json.dumps({"model": model, "frames": frames, "which": which, "dtype": dtype, "threads": threads})
+    payload = json.dumps({"model": model, "frames": frames, "which": which, "dtype": dtype, "lean": lean,
+                          "threads": threads})
     result = subprocess.run([sys.executable, "-m", "primeify.bench.peak", payload], capture_output=True, text=True,
                             timeout=timeout)
     if result.returncode != 0:
@@ -69,7 +73,8 @@ def main(argv: list[str]) -> int:
     if settings.get("threads"):
         torch.set_num_threads(settings["threads"])
     try:
-        out = measure_peak(settings["model"], settings["frames"], settings["which"], settings.get("dtype", "float32"))
+        out = measure_peak(settings["model"], settings["frames"], settings["which"], settings.get("dtype", "float32"),
+                           settings.get("lean", False))
     except (OSError, KeyError) as exc:  # no /proc (not Linux): the caller reports no figure
         print(f"primeify.bench.peak: cannot measure here ({exc})", file=sys.stderr)
         return 1

@@ -19,7 +19,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
             "device": args.device, "height": args.height, "width": args.width}
 
 
-def _cpu_memory_probe(settings: dict[str, Any], dtype: str) -> Any:
+def _cpu_memory_probe(settings: dict[str, Any], dtype: str, lean: bool) -> Any:
     """Peak memory of a row's variant in a fresh process, with that row's gate (routed or not)."""
     import torch
 
@@ -27,7 +27,7 @@ def _cpu_memory_probe(settings: dict[str, Any], dtype: str) -> Any:
 
     def probe(row: Any, which: str) -> int | None:
         gate = settings["min_tokens"] if row.routed else row.tokens + 1
-        return peak_in_subprocess({**settings, "min_tokens": gate}, row.frames, which, dtype,
+        return peak_in_subprocess({**settings, "min_tokens": gate}, row.frames, which, dtype, lean,
                                   threads=torch.get_num_threads())
 
     return probe
@@ -70,10 +70,11 @@ def run(args: argparse.Namespace) -> int:
     for name in args.dtype:  # e.g. float32,bfloat16: one table each
         dtype, why = resolve_dtype(name, args.device)
         dtype_name = str(dtype).removeprefix("torch.")
-        probe = _cpu_memory_probe(settings, dtype_name) if cpu and not args.no_memory else None
+        probe = _cpu_memory_probe(settings, dtype_name, args.lean) if cpu and not args.no_memory else None
         if not args.json:
             print(f"\n{dtype_name} ({why})\n{format_model_bench([])}", flush=True)
-        runs = bench_model(bench.adapter.forward, bench.model, args.frames, height=bench.height, width=bench.width,
+        forward = bench.adapter.lean_forward if args.lean else bench.adapter.forward
+        runs = bench_model(forward, bench.model, args.frames, height=bench.height, width=bench.width,
                            tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
                            warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
                            measure_flops=not args.no_flops, measure_memory=not args.no_memory, memory_probe=probe,
@@ -160,6 +161,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--without", type=lambda t: [n for n in t.split(",") if n], default=[],
                        help="top-level heads to skip in both models, e.g. point_head,track_head for a MapAnything-style "
                        "VGGT (with --dtype bfloat16 on a GPU: aggregator in bf16, camera and depth heads only)")
+    bench.add_argument("--lean", action="store_true",
+                       help="keep only the intermediate layers the heads read, in both models (VGGT: 5 of 24); "
+                       "backbones that keep nothing else run as usual")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--plot", help="write a latency plot to this PNG (needs matplotlib)")
     bench.set_defaults(func=run)
