@@ -5,6 +5,9 @@
     primeify.set_policy(model, "fixed", fractions=(0.5, 0.42, 0.08))
     print(primeify.format_routing_report(primeify.routing_report(model)))
     primeify.unwrap(model)                       # the very same original modules
+    primeify.merge_tokens(model, 0.5)            # FastVGGT-style token merging before global attention
+    print(primeify.format_merging_report(primeify.merging_report(model)))  # after a forward: effective ratios
+    primeify.unmerge_tokens(model)
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from .errors import (
     ArtifactError,
     BackboneMismatchError,
     CheckpointError,
+    MergingError,
     NoBuiltinModelError,
     NonFiniteInputError,
     NotWrappedError,
@@ -29,6 +33,7 @@ from .errors import (
 )
 from .export import load, save
 from .inspection import format_inspection, inspect
+from .merging import MergedAttention, format_merging_report, merge_tokens, merged_layers, merging_report, unmerge_tokens
 from .policy import POLICY_NAMES
 from .recipe import RecipeError
 from .router import HeadRouter
@@ -56,12 +61,18 @@ __all__ = [
     "routing_report",
     "format_routing_report",
     "prime_layers",
+    "merge_tokens",
+    "unmerge_tokens",
+    "merged_layers",
+    "merging_report",
+    "format_merging_report",
     "inspect",
     "format_inspection",
     "save",
     "load",
     "list_backbones",
     "PrimeAttention",
+    "MergedAttention",
     "PrimeConfig",
     "HeadRouter",
     "SurrogateAttention",
@@ -82,6 +93,7 @@ __all__ = [
     "WeightsError",
     "CheckpointError",
     "NoBuiltinModelError",
+    "MergingError",
 ]
 
 

@@ -16,6 +16,7 @@ __all__ = [
     "WeightsError",
     "CheckpointError",
     "NoBuiltinModelError",
+    "MergingError",
 ]
 
 
@@ -72,3 +73,7 @@ class CheckpointError(PrimeifyError, ValueError):
 
 class NoBuiltinModelError(PrimeifyError, ValueError):
     """The backbone has no architecture primeify can build (``generic``): the model must come from the caller."""
+
+
+class MergingError(PrimeifyError, ValueError):
+    """Token merging cannot be set up, undone or run as asked (merged already, not merged, a ratio it cannot meet)."""

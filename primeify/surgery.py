@@ -63,11 +63,14 @@ def wrap(
     Raises:
         AlreadyWrappedError, BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError,
         ArtifactError: before anything in ``model`` has changed.
+        MergingError: the model is token-merged (`primeify.merge_tokens`): wrap first, then merge.
     """
     from primeify.adapters import detect_adapter, get_adapter, resolve_targets
 
     from .export import read_artifact
+    from .merging import check_not_merged
 
+    check_not_merged(model, "wrapped")  # merging goes around the wrapped layers, not inside them
     if prime_layers(model) or hasattr(model, "primeify_state"):
         raise AlreadyWrappedError(
             f"{type(model).__name__} already holds PrimeAttention layers; call primeify.unwrap(model) first, "
