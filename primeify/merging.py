@@ -38,7 +38,7 @@ from torch.utils.hooks import RemovableHandle
 from .attention import PrimeAttention
 from .errors import BackboneMismatchError, MergingError
 from .spec import AttentionSpec, BoundCall
-from .surgery import WrapState, _replace, prime_layers
+from .surgery import WrapState, prime_layers, replace_module
 
 if TYPE_CHECKING:  # the adapters import primeify's modules: imported at call time
     from primeify.adapters import Adapter, SurgeryAdapter
@@ -463,7 +463,7 @@ def merge_tokens(
 
     # Every check has passed: change the model.
     for path, layer in layers.items():
-        _replace(model, path, layer)
+        replace_module(model, path, layer)
     hook = None
     if images_adapter is not None:
         hook = model.register_forward_pre_hook(_tokens_per_frame_hook(images_adapter, list(layers.values())),
@@ -478,7 +478,7 @@ def unmerge_tokens(model: nn.Module) -> nn.Module:
     if not layers:
         raise MergingError(f"{type(model).__name__} holds no token-merging layer; nothing to unmerge")
     for path, layer in layers.items():
-        _replace(model, path, layer.base)
+        replace_module(model, path, layer.base)
     state: MergeState | None = model.__dict__.pop(_STATE, None)
     if state is not None and state.hook is not None:
         state.hook.remove()

@@ -24,7 +24,7 @@ from .policy import MODE_NAMES, make_policy
 
 __all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
-           "prime_layers", "min_tokens_set_to"]
+           "prime_layers", "min_tokens_set_to", "replace_module"]
 
 
 @dataclass
@@ -98,7 +98,7 @@ def wrap(
     flags = {name: p.requires_grad for name, p in model.named_parameters()}
     model.requires_grad_(False)
     for path, prime in primes.items():
-        _replace(model, path, prime)
+        replace_module(model, path, prime)
         for param in prime.prime_parameters().values():
             param.requires_grad_(True)
     setattr(model, "primeify_state", WrapState(adapter.name, config, flags))  # a plain attribute: no Module or Tensor
@@ -114,7 +114,7 @@ def unwrap(model: nn.Module) -> nn.Module:
     if not layers:
         raise NotWrappedError(f"{type(model).__name__} holds no PrimeAttention layer; nothing to unwrap")
     for path, prime in layers.items():
-        _replace(model, path, prime.base)
+        replace_module(model, path, prime.base)
     state: WrapState | None = model.__dict__.pop("primeify_state", None)
     if state is not None:
         for name, param in model.named_parameters():
@@ -220,7 +220,8 @@ def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int) -> Iterator[
             layer.set_min_tokens(old)
 
 
-def _replace(model: nn.Module, path: str, module: nn.Module) -> None:
+def replace_module(model: nn.Module, path: str, module: nn.Module) -> None:
+    """Put ``module`` at ``path`` in ``model`` (the one way surgery, merging and the benchmarks swap layers)."""
     parent_path, _, name = path.rpartition(".")
     parent = model.get_submodule(parent_path) if parent_path else model
     setattr(parent, name, module)

@@ -24,8 +24,9 @@ import torch
 from torch import Tensor, nn
 
 from ..compare import heads_per_mode
+from ..merging import MergedAttention
 from ..policy import MODE_NAMES
-from ..surgery import _replace, min_tokens_set_to, mode_counts, prime_layers
+from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
 
@@ -45,6 +46,9 @@ class ModelBenchRow:
     original_s: float | None = None
     prime_s: float | None = None
     floor_s: float | None = None  # Prime layers swapped for their floors: the limit of this mix
+    merge_s: float | None = None  # token merging around the original layers (with ``merge``)
+    prime_merge_s: float | None = None  # token merging before Prime's routing
+    merge_ratio: float | None = None  # the effective share of eligible tokens merged
     mix: tuple[float, float, float] | None = None  # shares of all heads Prime sent to mean / surrogate / exact
     original_peak_bytes: int | None = None
     prime_peak_bytes: int | None = None
@@ -58,6 +62,14 @@ class ModelBenchRow:
         return self.original_s / self.prime_s if self.original_s and self.prime_s else None
 
     @property
+    def merge_speedup(self) -> float | None:
+        return self.original_s / self.merge_s if self.original_s and self.merge_s else None
+
+    @property
+    def prime_merge_speedup(self) -> float | None:
+        return self.original_s / self.prime_merge_s if self.original_s and self.prime_merge_s else None
+
+    @property
     def limit(self) -> float | None:
         """The floor's speedup: the most any Prime layer could give at this mix (Amdahl)."""
         return self.original_s / self.floor_s if self.original_s and self.floor_s else None
@@ -68,17 +80,26 @@ class ModelBenchRow:
         return self.floor_s / self.prime_s if self.floor_s and self.prime_s else None
 
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "speedup": self.speedup, "limit": self.limit, "of_limit": self.of_limit}
+        return {**asdict(self), "speedup": self.speedup, "limit": self.limit, "of_limit": self.of_limit,
+                "merge_speedup": self.merge_speedup, "prime_merge_speedup": self.prime_merge_speedup}
 
 
 class Swapper:
-    """Switch a wrapped model between its original attention modules, PrimeAttention and the floors."""
+    """Switch a wrapped model between its original attention modules, PrimeAttention, the floors and, with
+    ``merge`` (ratio, special tokens per frame, tokens per frame), token merging around either."""
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: nn.Module, merge: tuple[float, int, int] | None = None) -> None:
         self.model = model
         self.primes = prime_layers(model)
         self.originals = {path: layer.base for path, layer in self.primes.items()}
         self.floors: dict[str, nn.Module] = {}
+        self.merged: dict[str, dict[str, MergedAttention]] = {}
+        if merge is not None:
+            ratio, special, tokens = merge
+            for name, inner in (("merge", self.originals), ("prime+merge", self.primes)):
+                self.merged[name] = {path: MergedAttention(module, self.primes[path].spec, ratio, special,
+                                                           tokens_per_frame=tokens, path=path)
+                                     for path, module in inner.items()}
 
     def set_floors(self) -> None:
         """Floors at the exact-head counts of the Prime layers' last forward."""
@@ -86,9 +107,10 @@ class Swapper:
 
     def use(self, which: str) -> None:
         variants: dict[str, dict[str, nn.Module]] = {"original": dict(self.originals), "prime": dict(self.primes),
-                                                     "floor": self.floors}
+                                                     "floor": self.floors,
+                                                     **{name: dict(m) for name, m in self.merged.items()}}
         for path, module in variants[which].items():
-            _replace(self.model, path, module)
+            replace_module(self.model, path, module)
 
 
 def bench_images(frames: int, height: int, width: int, device: torch.device) -> Tensor:
@@ -115,6 +137,8 @@ def bench_model(
     measure_flops: bool = True,
     measure_memory: bool = True,
     calibrate: bool = False,
+    merge: float | None = None,
+    special_tokens: int = 0,
     memory_probe: MemoryProbe | None = None,
     log: Callable[[ModelBenchRow], None] | None = None,
 ) -> list[ModelBenchRow]:
@@ -123,11 +147,13 @@ def bench_model(
     ``model`` is wrapped, with the policy to measure already set (``fixed`` or ``routed``). With
     ``calibrate``, a row where routing is slower than the original is timed again with its layers
     running exact attention (the ``min_tokens`` gate), so that Prime is never slower; `calibrated_min_tokens`
-    then gives the gate these rows imply. Peak memory comes from ``memory_probe`` where given (on the CPU:
+    then gives the gate these rows imply. With ``merge`` (a ratio; ``special_tokens`` per frame are never merged),
+    token merging (`primeify.merging`) around the original layers and before Prime's routing are timed too.
+    Peak memory comes from ``memory_probe`` where given (on the CPU:
     a fresh process per measurement, `primeify.bench.peak`), else from this process (exact on a GPU).
     """
     device_t = torch.device(device)
-    swap = Swapper(model)
+    swap = Swapper(model, None if merge is None else (merge, special_tokens, tokens_per_frame))
     min_tokens = min(layer.min_tokens for layer in swap.primes.values())
     autocast = (torch.autocast(device_t.type, dtype=dtype) if dtype != torch.float32 else contextlib.nullcontext())
     rows = []
@@ -144,7 +170,7 @@ def bench_model(
             run("prime")  # the mix the floors copy
             row.mix = _mix(model)
             swap.set_floors()
-            times: dict[str, list[float]] = {"original": [], "prime": [], "floor": []}
+            times: dict[str, list[float]] = {name: [] for name in ("original", "prime", "floor", *swap.merged)}
             for i in range(warmup + repeats):
                 for which in times:
                     _sync(device_t)
@@ -153,7 +179,12 @@ def bench_model(
                     _sync(device_t)
                     if i >= warmup:
                         times[which].append(time.perf_counter() - began)
-            row.original_s, row.prime_s, row.floor_s = (statistics.median(times[w]) for w in times)
+            median = {name: statistics.median(t) for name, t in times.items()}
+            row.original_s, row.prime_s, row.floor_s = median["original"], median["prime"], median["floor"]
+            if swap.merged:
+                row.merge_s, row.prime_merge_s = median["merge"], median["prime+merge"]
+                ratios = [m.last_effective_ratio for m in swap.merged["merge"].values()]
+                row.merge_ratio = min((r for r in ratios if r is not None), default=None)
 
         def extras() -> None:
             _measure_extras(row, run, forward, model, images, swap, device_t, measure_flops)
@@ -226,18 +257,23 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> 
     return f"{value / scale:{spec}}{unit}"
 
 
-def format_model_bench(rows: list[ModelBenchRow], header: bool = True) -> str:
-    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), attention's share."""
+def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: bool | None = None) -> str:
+    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), with merging the
+    speedups of merging alone and of merging before Prime, attention's share."""
+    merging = any(r.merge_s is not None for r in rows) if merging is None else merging
+    extra = f" {'merge':>7} {'both':>7}" if merging else ""
     title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'floor s':>9} {'speedup':>8} {'limit':>7} "
-             f"{'of limit':>8} {'mix m/s/e %':>12} {'attn share':>10} "
+             f"{'of limit':>8} {'mix m/s/e %':>12}{extra} {'attn share':>10} "
              f"{'orig MiB':>9} {'prime MiB':>9} {'orig GFLOP':>11} {'prime GFLOP':>11}  note")
     lines = [title, "-" * len(title)] if header else []
     for r in rows:
         note = r.error or ("" if r.routed else "exact attention (below min_tokens)")
         mix = "/".join(f"{100 * m:.0f}" for m in r.mix) if r.mix else "-"
+        both = (f" {_fmt(r.merge_speedup, '>6.2f', unit='x')} {_fmt(r.prime_merge_speedup, '>6.2f', unit='x')}"
+                if merging else "")
         lines.append(f"{r.frames:>6} {r.tokens:>7} {_fmt(r.original_s, '>11.4f')} {_fmt(r.prime_s, '>9.4f')} "
                      f"{_fmt(r.floor_s, '>9.4f')} {_fmt(r.speedup, '>7.2f', unit='x')} {_fmt(r.limit, '>6.2f', unit='x')} "
-                     f"{_fmt(r.of_limit, '>7.0%')} {mix:>12} {_fmt(r.attention_share, '>9.1%')} "
+                     f"{_fmt(r.of_limit, '>7.0%')} {mix:>12}{both} {_fmt(r.attention_share, '>9.1%')} "
                      f"{_fmt(r.original_peak_bytes, '>9.1f', 2**20)} {_fmt(r.prime_peak_bytes, '>9.1f', 2**20)} "
                      f"{_fmt(r.original_flops, '>11.2f', 1e9)} {_fmt(r.prime_flops, '>11.2f', 1e9)}  {note}")
     return "\n".join(lines)

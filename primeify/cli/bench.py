@@ -72,15 +72,15 @@ def run(args: argparse.Namespace) -> int:
         dtype_name = str(dtype).removeprefix("torch.")
         probe = _cpu_memory_probe(settings, dtype_name, args.lean) if cpu and not args.no_memory else None
         if not args.json:
-            print(f"\n{dtype_name} ({why})\n{format_model_bench([])}", flush=True)
+            print(f"\n{dtype_name} ({why})\n{format_model_bench([], merging=args.merge is not None)}", flush=True)
         forward = bench.adapter.lean_forward if args.lean else bench.adapter.forward
         runs = bench_model(forward, bench.model, args.frames, height=bench.height, width=bench.width,
                            tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
                            warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
                            measure_flops=not args.no_flops, measure_memory=not args.no_memory, memory_probe=probe,
-                           calibrate=calibrate,
-                           log=None if args.json else (lambda row: print(format_model_bench([row], header=False),
-                                                                         flush=True)))
+                           calibrate=calibrate, merge=args.merge, special_tokens=bench.adapter.special_tokens,
+                           log=None if args.json else (lambda row: print(
+                               format_model_bench([row], header=False, merging=args.merge is not None), flush=True)))
         gate = calibrated_min_tokens(runs) if calibrate else int(args.min_tokens)
         rows += runs
         report.append({"dtype": dtype_name, "why": why, "min_tokens": gate})
@@ -95,7 +95,9 @@ def run(args: argparse.Namespace) -> int:
                           "rows": [r.to_dict() for r in rows]}, indent=2))
     else:
         print("\nlimit: the speedup with every Prime layer at its floor (q/k/v, the exact heads, the projection) at the "
-              "mix Prime used; of limit: Prime's share of it" + ("; memory: peak above the weights, one fresh "
+              "mix Prime used; of limit: Prime's share of it" + (f"; merge / both: speedups of token merging at ratio "
+              f"{args.merge} alone / before Prime (effective ratio {rows[-1].merge_ratio})" if args.merge is not None
+              and rows else "") + ("; memory: peak above the weights, one fresh "
                                                                   "process per figure" if cpu and not args.no_memory else ""))
     if args.plot:
         from ..plots import plot_latency
@@ -161,6 +163,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--without", type=lambda t: [n for n in t.split(",") if n], default=[],
                        help="top-level heads to skip in both models, e.g. point_head,track_head for a MapAnything-style "
                        "VGGT (with --dtype bfloat16 on a GPU: aggregator in bf16, camera and depth heads only)")
+    bench.add_argument("--merge", type=float, metavar="RATIO",
+                       help="also time token merging (FastVGGT-style, this share of the eligible tokens merged) around "
+                       "the original layers and before Prime's routing; the effective ratio is printed")
     bench.add_argument("--lean", action="store_true",
                        help="keep only the intermediate layers the heads read, in both models (VGGT: 5 of 24); "
                        "backbones that keep nothing else run as usual")

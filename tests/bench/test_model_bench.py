@@ -158,3 +158,19 @@ def test_bench_gives_a_table_per_dtype_with_memory_from_fresh_processes(capsys):
     assert all(r["original_peak_bytes"] > 0 and r["prime_peak_bytes"] > 0 for r in report["rows"])
     # the trained vggt-s has 6 heads: 3 mean, and one of the 0.25 shares rounds up (largest remainder, ties cheaper)
     assert all(r["mix"] == pytest.approx([3 / 6, 2 / 6, 1 / 6]) and r["floor_s"] > 0 for r in report["rows"])
+
+
+def test_merging_rows_time_merging_alone_and_before_prime_at_the_asked_ratio():
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), "vggt")
+    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
+    seen = []
+    base = model.aggregator.global_blocks[0].attn.base
+    handle = base.register_forward_pre_hook(lambda m, args, kwargs: seen.append(args[0].shape[1]), with_kwargs=True)
+    (row,) = bench_model(adapter.forward, model, [3], height=28, width=28, tokens_per_frame=9, warmup=0, repeats=1,
+                         measure_flops=False, measure_memory=False, merge=0.5, special_tokens=adapter.special_tokens)
+    handle.remove()
+    assert row.merge_s > 0 and row.prime_merge_s > 0 and row.merge_ratio == 0.5  # 4 of 8 eligible patches
+    assert 27 - 4 in seen  # the original layer saw the merged sequence in the merging-alone pass
+    assert isinstance(model.aggregator.global_blocks[0].attn, primeify.PrimeAttention)
+    assert "merge" in format_model_bench([row]).splitlines()[0]

@@ -1,0 +1,102 @@
+"""Static routing plans: each head frozen to one mode, so inference needs no routing decision.
+
+Most heads take the same mode on every input and at every length (with relative saliencies, see the
+README's "Routing across lengths"). For them the router is dead weight at inference: a static plan,
+read off the routed policy's own decisions on calibration samples, freezes each head. A head whose
+mode is not stable takes the costliest mode it took in a real share of the passes (never a cheaper
+one than the routed policy would have given it there), so a plan errs on the side of fidelity. Under
+`StaticPolicy` a layer runs the router only for its surrogate heads, whose context is the router's
+routing vector, and its control flow no longer depends on the data: it compiles with
+``torch.compile(fullgraph=True)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from .policy import MEAN, MODE_NAMES, Mode
+
+if TYPE_CHECKING:
+    from .attention import PrimeAttention
+
+__all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "format_plan"]
+
+
+@dataclass(frozen=True)
+class StaticPolicy:
+    """One mode per head, the same for every input (`Mode` values, head order)."""
+
+    modes: tuple[int, ...]
+    name: ClassVar[str] = "static"
+
+    def __post_init__(self) -> None:
+        modes = tuple(int(m) for m in self.modes)
+        if not modes or any(m not in tuple(Mode) for m in modes):
+            raise ValueError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
+                             f"got {self.modes}")
+        object.__setattr__(self, "modes", modes)
+
+    def heads(self, mode: int) -> list[int]:
+        """The heads frozen to ``mode``."""
+        return [h for h, m in enumerate(self.modes) if m == mode]
+
+    def assign(self, batch: int, device: torch.device | str = "cpu") -> Tensor:
+        """Modes (B, H) for a batch of ``batch`` samples: the plan, for every sample."""
+        return torch.tensor(self.modes, dtype=torch.long, device=device).expand(batch, -1)
+
+
+def mode_statistics(layers: dict[str, PrimeAttention], run: Callable[[Any], object], inputs: Iterable[Any]) -> dict[str, Tensor]:
+    """Per layer, how often each head took each mode: (H, 3) counts over ``run(x)`` for every x of ``inputs``.
+
+    ``layers`` are the model's Prime layers (`primeify.prime_layers`), already under the policy whose
+    decisions are counted (the routed one); each sample of a batch counts once.
+    """
+    counts: dict[str, Tensor] = {}
+    for x in inputs:
+        run(x)
+        for path, layer in layers.items():
+            modes = layer.last_modes  # (B, H)
+            if modes is None:
+                continue
+            one_hot = torch.nn.functional.one_hot(modes.cpu(), len(MODE_NAMES)).sum(0)  # (H, 3)
+            counts[path] = counts.get(path, torch.zeros_like(one_hot)) + one_hot
+    return counts
+
+
+def derive_plan(counts: dict[str, Tensor], stability: float = 0.9) -> tuple[dict[str, tuple[int, ...]], dict[str, Any]]:
+    """A static plan from `mode_statistics`: each head's mode where it took it in at least ``stability`` of the
+    passes, else the costliest mode it took in more than ``1 - stability`` of them.
+
+    Returns:
+        The plan (layer path -> one mode per head) and a summary: heads per mode and how many were stable.
+    """
+    if not 0.5 < stability <= 1.0:
+        raise ValueError(f"stability must be in (0.5, 1], got {stability}")
+    plan: dict[str, tuple[int, ...]] = {}
+    stable = total = 0
+    for path, c in counts.items():
+        share = c.double() / c.sum(-1, keepdim=True).clamp_min(1)  # (H, 3)
+        top_share, top = share.max(dim=-1)
+        frequent = share > 1.0 - stability  # (H, 3) modes taken in a real share of the passes
+        costliest = torch.where(frequent, torch.arange(len(MODE_NAMES)), torch.tensor(int(MEAN))).amax(-1)  # (H,)
+        modes = torch.where(top_share >= stability, top, costliest)
+        plan[path] = tuple(int(m) for m in modes)
+        stable += int((top_share >= stability).sum())
+        total += len(modes)
+    heads = {name: sum(m == i for modes in plan.values() for m in modes) for i, name in enumerate(MODE_NAMES)}
+    return plan, {"stability": stability, "heads": heads, "stable_heads": stable, "total_heads": total}
+
+
+def format_plan(summary: dict[str, Any]) -> str:
+    """One line: heads per mode, and how many were stable."""
+    heads, total = summary["heads"], max(1, summary["total_heads"])
+    mix = " / ".join(f"{heads[m]} {m}" for m in MODE_NAMES)
+    return (f"static plan: {mix} heads ({100 * heads['exact'] / total:.1f} % exact); {summary['stable_heads']} of "
+            f"{summary['total_heads']} heads took one mode in at least {summary['stability']:.0%} of the passes, "
+            f"the others their costliest frequent mode")
+
