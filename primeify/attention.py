@@ -31,6 +31,7 @@ from .policy import (
     Policy,
     RoutedPolicy,
     SoftPolicy,
+    StaticPolicy,
     Thresholds,
 )
 from .router import HeadRouter
@@ -71,6 +72,7 @@ class PrimeAttention(nn.Module):
         self.router.to(device=weight.device, dtype=weight.dtype)
         self.surrogate.to(device=weight.device, dtype=weight.dtype)
         self.policy: Policy = ExactPolicy()
+        self.static_plan: StaticPolicy | None = None  # this layer's static plan, if it has one (`set_static_plan`)
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
         self.last_saliency: Tensor | None = None  # (B, H) saliencies of the last routed forward
         # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
@@ -144,10 +146,22 @@ class PrimeAttention(nn.Module):
             raise ValueError(f"min_tokens must be >= 0, got {value}")
         self._min_tokens = value
 
+    def set_static_plan(self, modes: tuple[int, ...] | None) -> None:
+        """The plan ``set_policy(model, "static")`` runs: one mode per head (None: none).
+
+        Raises:
+            ValueError: not one valid mode per head; nothing has changed.
+        """
+        plan = None if modes is None else StaticPolicy(tuple(modes))
+        if plan is not None and len(plan.modes) != self.num_heads:
+            raise ValueError(f"{self.path or 'PrimeAttention'}: a static plan of {len(plan.modes)} heads for "
+                             f"{self.num_heads} heads")
+        self.static_plan = plan
+
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        short = N < self._min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy))
+        short = N < self._min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy))
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
             if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
@@ -158,7 +172,13 @@ class PrimeAttention(nn.Module):
         self.spec.check_routable(call, self.path)
         q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
         mask = self.spec.mask(call)
-        if isinstance(self.policy, LayerPolicy):  # e.g. stage 1 of distillation: the policy computes the layer
+        if isinstance(self.policy, StaticPolicy):  # a frozen plan: no routing decision, no saliency
+            self._check_routable(mask)
+            y = self._static(q, k, v, self.policy)
+            if not torch.compiler.is_compiling():  # a data-dependent check: outside compiled graphs only
+                self._check_finite(x, y.sum(dim=(1, 3), dtype=torch.float32))  # NaN anywhere reaches every head's sum
+            self._record(self.policy.assign(B, x.device), None)
+        elif isinstance(self.policy, LayerPolicy):  # e.g. stage 1 of distillation: the policy computes the layer
             self._check_routable(mask)
             out, s = self.policy.forward_layer(self, q, k, v)  # (B, H, N, d), (B, H)
             self._check_finite(x, s)
@@ -196,17 +216,43 @@ class PrimeAttention(nn.Module):
         y = v.new_empty(B, N, H, d)  # merged layout: the final reshape to (B, N, C) is free
         exact_b, exact_h = (modes == EXACT).nonzero(as_tuple=True)
         if exact_b.numel():
-            pairs = (exact_b, exact_h)
-            out = self._attention(q[pairs].unsqueeze(0), k[pairs].unsqueeze(0), v[pairs].unsqueeze(0))  # (1, E, N, d)
+            pairs = list(zip(exact_b.tolist(), exact_h.tolist()))
+            out = self._attention(*(_gather(t, pairs) for t in (q, k, v)))  # (1, E, N, d)
             y[exact_b, :, exact_h] = out.squeeze(0)
         sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
-        if sur_b.numel():
+        if sur_b.numel() and self.surrogate.can_write_pairs(v):  # inference: chunked, straight into y
+            self.surrogate.write_pairs(y, v, r, sur_b, sur_h)
+        elif sur_b.numel():
             qk = (q[sur_b, sur_h], k[sur_b, sur_h]) if self.surrogate.needs_qk else ()
             seeds = self.pair_seeds(sur_b, sur_h)
             y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk, seeds=seeds)  # (S, N, d)
         mean_b, mean_h = (modes == MEAN).nonzero(as_tuple=True)
         if mean_b.numel():
             y[mean_b, :, mean_h] = v.mean(dim=2)[mean_b, mean_h].unsqueeze(1)  # (M, 1, d) broadcast over N
+        return y
+
+    def _static(self, q: Tensor, k: Tensor, v: Tensor, plan: StaticPolicy) -> Tensor:
+        """A static plan: each mode over its heads for every sample, the router run only for the surrogate heads
+        (their context is its routing vector). The head lists are constants: no data-dependent control flow.
+        Returns (B, N, H, d)."""
+        B, H, N, d = v.shape
+        if len(plan.modes) != H:
+            raise ValueError(f"{self.path or 'PrimeAttention'}: the static plan has {len(plan.modes)} heads, the layer {H}")
+        y = v.new_empty(B, N, H, d)
+        exact, surrogate, mean = plan.heads(EXACT), plan.heads(SURROGATE), plan.heads(MEAN)
+        if exact:
+            y[:, :, exact] = self._attention(q[:, exact], k[:, exact], v[:, exact]).transpose(1, 2)  # (B, N, E, d)
+        if surrogate:
+            qs, ks = q[:, surrogate], k[:, surrogate]  # (B, Hs, N, d)
+            r = self.router(qs, ks, heads=surrogate)[0]  # (B, Hs, N)
+            heads = torch.tensor(surrogate, device=v.device).repeat(B)  # head of each (sample, head) pair
+            samples = torch.arange(B).repeat_interleave(len(surrogate))
+            qk = (qs.flatten(0, 1), ks.flatten(0, 1)) if self.surrogate.needs_qk else ()
+            out = self.surrogate(v[:, surrogate].flatten(0, 1), r.flatten(0, 1), heads, *qk,
+                                 seeds=self.pair_seeds(samples, heads.cpu()))  # (B * Hs, N, d)
+            y[:, :, surrogate] = out.view(B, len(surrogate), N, d).transpose(1, 2)  # (B, N, Hs, d)
+        if mean:
+            y[:, :, mean] = v[:, mean].mean(dim=2).unsqueeze(1)  # (B, 1, Hm, d) broadcast over N
         return y
 
     def _soft(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, weights: Tensor) -> Tensor:
@@ -260,6 +306,12 @@ class PrimeAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return f"policy={self.policy!r}"
+
+
+def _gather(t: Tensor, pairs: list[tuple[int, int]]) -> Tensor:
+    """(1, P, N, d): t[b, h] of each (sample, head) pair of t (B, H, N, d), as one SDPA batch. A stack of views
+    copies each head's rows once; advanced indexing of a strided view of the qkv output is several times slower."""
+    return torch.stack([t[b, h] for b, h in pairs]).unsqueeze(0)
 
 
 def every_pair(batch: int, heads: int) -> tuple[Tensor, Tensor]:

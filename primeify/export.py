@@ -26,9 +26,10 @@ from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
 from .files import default_mode
-from .policy import RoutedPolicy
+from .policy import RoutedPolicy, StaticPolicy
 
-__all__ = ["save", "load", "read_artifact", "set_thresholds", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION"]
+__all__ = ["save", "load", "read_artifact", "set_thresholds", "set_static_plan", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME",
+           "FORMAT_VERSION"]
 
 CONFIG_NAME = "primeify_config.json"
 WEIGHTS_NAME = "primeify_model.safetensors"
@@ -69,6 +70,7 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         if key not in base or base[key].shape != value.shape:
             raise ArtifactError(f"tuned base weight {key!r} is not a base parameter of a wrapped layer of that shape")
         tensors[key] = value.detach().to("cpu").contiguous()
+    static = all(layer.static_plan is not None for layer in layers.values())
     thresholds = {}
     for p, layer in layers.items():
         # the layer's, or those a routed policy set with its own overrides them with
@@ -85,6 +87,7 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         "thresholds": thresholds,
         "base_fingerprint": _fingerprint(layers),
         "tuned_base": sorted(tuned_base or {}),
+        "static_plan": {p: list(cast(StaticPolicy, layer.static_plan).modes) for p, layer in layers.items()} if static else None,
         "summary": summary or {},
     }
     _atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
@@ -123,6 +126,7 @@ class Artifact:
     tensors: dict[str, torch.Tensor]
     summary: dict[str, Any]
     tuned_base: list[str]
+    static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.static`)
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:
         """Raise `ArtifactError` unless the artifact fits these (not yet inserted) layers."""
@@ -144,6 +148,10 @@ class Artifact:
                 f"{self.path / WEIGHTS_NAME} does not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}, "
                 f"wrong shape {[(k, tuple(self.tensors[k].shape), tuple(expected[k])) for k in wrong[:5]]}"
             )
+        if self.static_plan is not None:
+            wrong_heads = [p for p, layer in layers.items() if len(self.static_plan[p]) != layer.num_heads]
+            if wrong_heads:
+                raise ArtifactError(f"{self.path}'s static plan does not fit the model's head counts at {wrong_heads[:5]}")
         found = _fingerprint(layers)
         if found != self.fingerprint:
             raise ArtifactError(
@@ -160,6 +168,12 @@ class Artifact:
                 for name, param in layer.prime_parameters().items():
                     param.copy_(self.tensors[f"{p}.{name}"])
                 layer.set_thresholds(self.thresholds[p]["tau_low"], self.thresholds[p]["tau_high"])  # read_artifact checked them
+                layer.set_static_plan(None if self.static_plan is None else self.static_plan[p])  # check_against: fits
+
+    def set_default_policy(self, layers: dict[str, PrimeAttention]) -> None:
+        """The artifact's own policy: its static plan where it has one, else routing by its thresholds."""
+        for layer in layers.values():
+            layer.policy = layer.static_plan or RoutedPolicy()
 
 
 def read_artifact(path: str | Path) -> Artifact:
@@ -180,6 +194,11 @@ def read_artifact(path: str | Path) -> Artifact:
                             meta["base_fingerprint"], {}, dict(meta.get("summary") or {}), list(meta.get("tuned_base", [])))
         for target in artifact.targets:  # checked here: loading sets them on the layers after the weights
             check_thresholds(artifact.thresholds[target]["tau_low"], artifact.thresholds[target]["tau_high"], config.saliency)
+        if meta.get("static_plan") is not None:
+            plan = meta["static_plan"]
+            if sorted(plan) != sorted(artifact.targets):
+                raise ArtifactError(f"{config_file}'s static plan does not name the artifact's targets")
+            artifact.static_plan = {p: StaticPolicy(tuple(plan[p])).modes for p in artifact.targets}  # values checked
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ArtifactError):
             raise
@@ -194,7 +213,7 @@ def read_artifact(path: str | Path) -> Artifact:
 def load(model: nn.Module, path: str | Path) -> nn.Module:
     """Bring an artifact back: wraps a plain model, or loads into an already wrapped one."""
     from .merging import check_not_merged
-    from .surgery import WrapState, prime_layers, set_policy, wrap
+    from .surgery import WrapState, prime_layers, wrap
 
     check_not_merged(model, "loaded into")
     layers = prime_layers(model)
@@ -203,7 +222,8 @@ def load(model: nn.Module, path: str | Path) -> nn.Module:
     artifact = read_artifact(path)
     artifact.check_against(model, cast(WrapState, model.primeify_state).backbone, layers)
     artifact.load_into(layers)
-    return set_policy(model, "routed")
+    artifact.set_default_policy(layers)
+    return model
 
 
 def set_thresholds(path: str | Path, tau_low: float, tau_high: float, record: dict[str, Any]) -> None:
@@ -215,4 +235,18 @@ def set_thresholds(path: str | Path, tau_low: float, tau_high: float, record: di
     check_thresholds(tau_low, tau_high, artifact.config.saliency)
     meta["thresholds"] = {p: {"tau_low": tau_low, "tau_high": tau_high} for p in artifact.targets}
     meta.setdefault("summary", {})["calibration"] = record
+    _atomic_write(config_file, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
+
+
+def set_static_plan(path: str | Path, plan: dict[str, tuple[int, ...]] | None, record: dict[str, Any]) -> None:
+    """Write ``plan`` (`primeify.static.derive_plan`) into the artifact at ``path`` as its default policy, keeping
+    ``record`` (how it was derived) in its summary under ``static``; None removes a plan. Weights are untouched."""
+    artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
+    if plan is not None and sorted(plan) != sorted(artifact.targets):
+        raise ArtifactError(f"the plan names other layers than {artifact.path}'s targets")
+    config_file = artifact.path / CONFIG_NAME
+    meta = json.loads(config_file.read_text())
+    meta["static_plan"] = None if plan is None else {p: [int(m) for m in StaticPolicy(tuple(plan[p])).modes]
+                                                      for p in artifact.targets}
+    meta.setdefault("summary", {})["static"] = record
     _atomic_write(config_file, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))

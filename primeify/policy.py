@@ -7,6 +7,8 @@
 - ``soft``: training-time mixture of all three modes (see `SoftPolicy.weights`).
 - ``fixed``: each sample's heads ranked by saliency and split in given proportions, for
   benchmarks and calibration while routers are untrained.
+- ``static``: one mode per head, the same for every input (`primeify.static` derives plans): no
+  routing decision at inference, the router run only for the surrogate heads.
 
 ``routed`` and ``soft`` without thresholds of their own (the default) follow those of the layer
 they run in, which it passes to ``assign``/``weights`` at every forward (`PrimeAttention.set_thresholds`).
@@ -41,6 +43,7 @@ __all__ = [
     "SoftPolicy",
     "FixedPolicy",
     "LayerPolicy",
+    "StaticPolicy",
     "Mode",
     "Policy",
     "POLICY_NAMES",
@@ -243,6 +246,29 @@ class FixedPolicy:
         return modes
 
 
+@dataclass(frozen=True)
+class StaticPolicy:
+    """One mode per head, the same for every input (`Mode` values, head order)."""
+
+    modes: tuple[int, ...]
+    name: ClassVar[str] = "static"
+
+    def __post_init__(self) -> None:
+        modes = tuple(int(m) for m in self.modes)
+        if not modes or any(m not in tuple(Mode) for m in modes):
+            raise ValueError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
+                             f"got {self.modes}")
+        object.__setattr__(self, "modes", modes)
+
+    def heads(self, mode: int) -> list[int]:
+        """The heads frozen to ``mode``."""
+        return [h for h, m in enumerate(self.modes) if m == mode]
+
+    def assign(self, batch: int, device: torch.device | str = "cpu") -> Tensor:
+        """Modes (B, H) for a batch of ``batch`` samples: the plan, for every sample."""
+        return torch.tensor(self.modes, dtype=torch.long, device=device).expand(batch, -1)
+
+
 class LayerPolicy:
     """A policy that computes the layer from its q, k, v itself (stage 1 of distillation is one).
 
@@ -257,7 +283,7 @@ class LayerPolicy:
         raise NotImplementedError
 
 
-Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, LayerPolicy]
+Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, StaticPolicy, LayerPolicy]
 _POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy)}
 POLICY_NAMES = tuple(_POLICIES)
 

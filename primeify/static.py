@@ -13,41 +13,17 @@ routing vector, and its control flow no longer depends on the data: it compiles 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from .policy import MEAN, MODE_NAMES, Mode
+from .policy import MEAN, MODE_NAMES, StaticPolicy  # StaticPolicy lives with the other policies
 
 if TYPE_CHECKING:
     from .attention import PrimeAttention
 
-__all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "format_plan"]
-
-
-@dataclass(frozen=True)
-class StaticPolicy:
-    """One mode per head, the same for every input (`Mode` values, head order)."""
-
-    modes: tuple[int, ...]
-    name: ClassVar[str] = "static"
-
-    def __post_init__(self) -> None:
-        modes = tuple(int(m) for m in self.modes)
-        if not modes or any(m not in tuple(Mode) for m in modes):
-            raise ValueError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
-                             f"got {self.modes}")
-        object.__setattr__(self, "modes", modes)
-
-    def heads(self, mode: int) -> list[int]:
-        """The heads frozen to ``mode``."""
-        return [h for h, m in enumerate(self.modes) if m == mode]
-
-    def assign(self, batch: int, device: torch.device | str = "cpu") -> Tensor:
-        """Modes (B, H) for a batch of ``batch`` samples: the plan, for every sample."""
-        return torch.tensor(self.modes, dtype=torch.long, device=device).expand(batch, -1)
+__all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "format_plan", "apply_plan", "plan_on"]
 
 
 def mode_statistics(layers: dict[str, PrimeAttention], run: Callable[[Any], object], inputs: Iterable[Any]) -> dict[str, Tensor]:
@@ -100,3 +76,32 @@ def format_plan(summary: dict[str, Any]) -> str:
             f"{summary['total_heads']} heads took one mode in at least {summary['stability']:.0%} of the passes, "
             f"the others their costliest frequent mode")
 
+
+
+def apply_plan(model: nn.Module, plan: dict[str, tuple[int, ...]]) -> nn.Module:
+    """Give every Prime layer of ``model`` its static plan and run it (`set_policy(model, "static")`); every layer
+    is checked before any changes."""
+    from .surgery import prime_layers
+
+    layers = prime_layers(model, required=True)
+    if sorted(plan) != sorted(layers):
+        raise ValueError(f"the plan names {sorted(plan)[:3]}..., the model's layers are {sorted(layers)[:3]}...")
+    policies = {p: StaticPolicy(plan[p]) for p in layers}
+    bad = [p for p, layer in layers.items() if len(policies[p].modes) != layer.num_heads]
+    if bad:
+        raise ValueError(f"the plan's head counts do not fit the layers at {bad[:5]}")
+    for p, layer in layers.items():
+        layer.static_plan = layer.policy = policies[p]
+    return model
+
+
+def plan_on(forward: Callable[[nn.Module, Tensor], object], model: nn.Module, samples: Iterable[Tensor],
+            stability: float = 0.9) -> tuple[dict[str, tuple[int, ...]], dict[str, Any]]:
+    """The static plan of ``model``'s routed policy on ``samples`` (image batches, of several lengths for a plan that
+    holds across lengths): `mode_statistics` under `policy_set(model, "routed")`, then `derive_plan`."""
+    from .surgery import policy_set, prime_layers
+
+    layers = prime_layers(model, required=True)
+    with torch.inference_mode(), policy_set(model, "routed"):
+        counts = mode_statistics(layers, lambda images: forward(model, images), samples)
+    return derive_plan(counts, stability)

@@ -12,7 +12,7 @@ import contextlib
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -20,7 +20,7 @@ from torch import nn
 from .attention import PrimeAttention
 from .config import PrimeConfig
 from .errors import AlreadyWrappedError, NotWrappedError
-from .policy import MODE_NAMES, make_policy
+from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 
 __all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
@@ -104,7 +104,7 @@ def wrap(
     setattr(model, "primeify_state", WrapState(adapter.name, config, flags))  # a plain attribute: no Module or Tensor
     if loaded is not None:
         loaded.load_into(primes)
-        set_policy(model, "routed")
+        loaded.set_default_policy(primes)
     return model
 
 
@@ -123,14 +123,22 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 
 def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
-    """Switch every PrimeAttention layer to ``policy`` ("exact", "routed", "soft", "fixed").
+    """Switch every PrimeAttention layer to ``policy`` ("exact", "routed", "soft", "fixed", "static").
 
     ``routed`` and ``soft`` route at each layer's thresholds, also after a later `apply_thresholds`, unless
     ``tau_low``/``tau_high`` override them; the soft temperature defaults to the layer's config; ``fixed`` takes
-    ``fractions=(mean, surrogate, exact)``. All layers are validated before any is switched.
+    ``fractions=(mean, surrogate, exact)``; ``static`` runs each layer's static plan (`primeify.static`). All
+    layers are validated before any is switched.
     """
     layers = prime_layers(model, required=True)
-    policies = {path: make_policy(policy, layer.config, **kwargs) for path, layer in layers.items()}
+    if policy == "static":
+        missing = [path for path, layer in layers.items() if layer.static_plan is None]
+        if missing or kwargs:
+            raise ValueError(f"policy 'static' takes no options and runs each layer's own plan; layers without one: "
+                             f"{missing[:3]} (derive one with `primeify calibrate --static` or primeify.static.apply_plan)")
+        policies: dict[str, Policy] = {path: cast(StaticPolicy, layer.static_plan) for path, layer in layers.items()}
+    else:
+        policies = {path: make_policy(policy, layer.config, **kwargs) for path, layer in layers.items()}
     for path, layer in layers.items():
         layer.policy = policies[path]
     return model

@@ -117,3 +117,27 @@ def test_convert_meets_a_fidelity_floor_named_in_the_recipe(tmp_path):
     assert summary["thresholds"]["tau_high"] == record["chosen"]["tau_high"]
     cheaper = [r for r in record["explored"] if r["mix"]["exact"] < record["chosen"]["mix"]["exact"]]
     assert all(r["abs_rel_vs_teacher"] > 0.002 for r in cheaper)  # nothing cheaper met the floor
+
+
+def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tmp_path, capsys):
+    import json
+    import shutil
+
+    from primeify.cli import main
+    from primeify.export import read_artifact
+    from primeify.teachers import pretrained
+
+    planned = tmp_path / "planned"
+    shutil.copytree(artifact, planned)
+    assert main([*CALIBRATE, "--artifact", str(planned), "--static", "--static-views", "2,4", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert sum(record["heads"].values()) == record["total_heads"] and set(record["output_errors_vs_teacher"]) == {"2", "4"}
+    plan = read_artifact(planned).static_plan
+    assert plan is not None and read_artifact(artifact).static_plan is None  # written to the copy only
+    model = primeify.wrap(pretrained("pi3"), "pi3", artifact=planned)
+    assert {p: layer.policy.modes for p, layer in primeify.prime_layers(model).items()} == plan
+    assert main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--samples", "1", "--views", "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["routing"]["policy"] == "static"
+    with pytest.raises(SystemExit) as exit_info:  # a plan is needed to run one
+        main(["eval", "--backbone", "pi3", "--artifact", str(artifact), "--policy", "static", "--samples", "1"])
+    assert exit_info.value.code == 2 and "calibrate --artifact" in capsys.readouterr().err

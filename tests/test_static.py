@@ -29,3 +29,95 @@ def test_a_static_policy_gives_every_sample_the_plan_and_refuses_bad_modes():
     assert policy.heads(EXACT) == [1]
     with pytest.raises(ValueError, match="one mode per head"):
         StaticPolicy((0, 3))
+
+
+def _routed_teacher():
+    import primeify
+    from primeify.teachers import pretrained
+
+    model = primeify.wrap(pretrained("vggt"), "vggt")  # trained: routing is not uniform
+    primeify.set_policy(model, "routed")
+    return model
+
+
+def test_a_plan_of_the_routed_modes_gives_the_routed_output_without_routing():
+    from torch.testing import assert_close
+
+    import primeify
+    from primeify.adapters import get_adapter
+    from primeify.data.synthetic import SyntheticScenes
+    from primeify.static import apply_plan
+
+    adapter, model = get_adapter("vggt"), _routed_teacher()
+    images = SyntheticScenes(1, 6, 84, 112, seed=1)[0]["images"][None]
+    with torch.inference_mode():
+        routed = adapter.forward(model, images)
+        layers = primeify.prime_layers(model)
+        plan = {p: tuple(layer.last_modes[0].tolist()) for p, layer in layers.items()}
+        apply_plan(model, plan)
+        calls = []
+        handles = [layer.router.register_forward_pre_hook(lambda m, a, k: calls.append(a[0].shape[1]), with_kwargs=True)
+                   for layer in layers.values()]
+        static = adapter.forward(model, images)
+    for handle in handles:
+        handle.remove()
+    for key in routed:
+        assert_close(static[key], routed[key], rtol=1e-5, atol=1e-5, msg=key)
+    surrogate_heads = [sum(m == SURROGATE for m in modes) for modes in plan.values() if SURROGATE in modes]
+    assert calls == surrogate_heads  # the router ran only where a surrogate needs it, on those heads alone
+    assert all(isinstance(layer.policy, StaticPolicy) for layer in layers.values())
+
+
+def test_a_static_layer_compiles_as_one_graph():
+    from primeify.attention import PrimeAttention
+    from primeify.reference import ReferenceAttention
+    from primeify.spec import AttentionSpec
+
+    torch.manual_seed(0)
+    # q/k norm, no RoPE: VGGT's and Pi3's RoPE size their tables from the positions' maximum, a data-dependent
+    # size where a full graph must break (README, "Static plans")
+    layer = PrimeAttention(ReferenceAttention(64, 4, qk_norm=True, rope=False), AttentionSpec()).eval()
+    layer.policy = StaticPolicy((MEAN, SURROGATE, EXACT, SURROGATE))
+    x = torch.randn(2, 96, 64)
+    with torch.inference_mode():
+        eager = layer(x)
+        compiled = torch.compile(layer, fullgraph=True, backend="eager")(x)  # a graph break would raise
+    torch.testing.assert_close(compiled, eager)
+
+
+def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path):
+    import json
+
+    import primeify
+    from primeify.adapters import get_adapter
+    from primeify.errors import ArtifactError
+    from primeify.export import CONFIG_NAME, set_static_plan
+
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), "vggt")
+    primeify.save(model, tmp_path / "a")
+    plan = {p: (MEAN, SURROGATE, EXACT, EXACT) for p in primeify.prime_layers(model)}
+    set_static_plan(tmp_path / "a", plan, {"how": "test"})
+    loaded = primeify.wrap(adapter.tiny_model(), "vggt", artifact=tmp_path / "a")
+    assert {p: layer.policy for p, layer in primeify.prime_layers(loaded).items()} == {p: StaticPolicy(m) for p, m in plan.items()}
+    meta = json.loads((tmp_path / "a" / CONFIG_NAME).read_text())
+    meta["static_plan"] = {p: [0, 1] for p in plan}  # 2 heads for 4-head layers
+    (tmp_path / "a" / CONFIG_NAME).write_text(json.dumps(meta))
+    fresh = adapter.tiny_model()
+    with pytest.raises(ArtifactError, match="head counts"):
+        primeify.wrap(fresh, "vggt", artifact=tmp_path / "a")
+    assert not primeify.prime_layers(fresh)  # refused before any change
+
+
+def test_a_static_plan_still_refuses_non_finite_inputs():
+    from primeify.attention import PrimeAttention
+    from primeify.errors import NonFiniteInputError
+    from primeify.reference import ReferenceAttention
+    from primeify.spec import AttentionSpec
+
+    layer = PrimeAttention(ReferenceAttention(32, 2, qk_norm=False, rope=False), AttentionSpec()).eval()
+    layer.policy = StaticPolicy((MEAN, EXACT))
+    x = torch.randn(1, 10, 32)
+    x[0, 3, 5] = float("nan")
+    with pytest.raises(NonFiniteInputError, match="1 NaN"):
+        layer(x)

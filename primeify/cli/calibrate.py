@@ -7,9 +7,47 @@ import json
 import sys
 from typing import Any
 
-from .common import UsageError, adapter_for, model_arguments, samples_for_args, teacher_for
+from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for
 
 __all__ = ["add_parser", "run"]
+
+
+def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) -> int:
+    """Derive the static plan at the artifact's thresholds over ``--static-views`` and write it into the artifact."""
+    import copy
+
+    from ..compare import output_errors, run_under
+    from ..export import set_static_plan
+    from ..static import apply_plan, format_plan, plan_on
+
+    by_views = {}
+    for views in args.static_views:  # the plan must hold across lengths: samples of each
+        at = copy.copy(args)
+        at.views = views
+        by_views[views] = [s["images"][None].to(args.device) for s in samples_for_args(at, adapter, teacher)]
+    plan, summary = plan_on(adapter.forward, model, [x for xs in by_views.values() for x in xs], args.stability)
+    apply_plan(model, plan)
+    errors: dict[str, dict[str, float]] = {}
+    for views, xs in by_views.items():  # what freezing costs against dynamic routing, output by output
+        rows: dict[str, list[dict[str, float]]] = {"routed": [], "static": []}
+        for x in xs:
+            teacher_out = run_under(adapter.forward, model, x, "exact").outputs
+            for policy in rows:
+                rows[policy].append(output_errors(run_under(adapter.forward, model, x, policy).outputs, teacher_out))
+        errors[str(views)] = {f"{policy} {key}": sum(r[key] for r in got) / len(got)
+                              for policy, got in rows.items() for key in got[0]}
+    record = {**summary, "views": args.static_views, "samples": args.samples, "output_errors_vs_teacher": errors}
+    set_static_plan(args.artifact, plan, record)
+    if args.json:
+        print(json.dumps(record, indent=2))
+    else:
+        print(format_plan(summary))
+        for views, row in errors.items():
+            print(f"  {views} views, relative error against the teacher: " + ", ".join(
+                f"{key} {value:.4f}" for key, value in row.items() if key.split()[1] in ("depth", "pose_enc", "points")))
+        print(f"static plan written to {args.artifact} (its default policy now; `primeify eval --policy routed` "
+              "compares the dynamic one)")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -17,13 +55,17 @@ def run(args: argparse.Namespace) -> int:
     from ..calibrate import choose, explore, format_tradeoff, parse_targets
     from ..export import set_thresholds
 
+    if not args.target and not args.static:
+        raise UsageError("give --target KEY=VALUE (thresholds for a target), --static (a static plan), or both")
     try:
-        targets = parse_targets(args.target)
+        targets = parse_targets(args.target) if args.target else {}
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     adapter = adapter_for(args)
     model, teacher = teacher_for(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
+    if not targets:
+        return _static_plan(args, adapter, model, teacher)
     samples = [s["images"] for s in samples_for_args(args, adapter, teacher)]
     rows = explore(adapter, model, samples, args.mean_fraction)
     chosen, reachable = choose(rows, targets)
@@ -43,6 +85,11 @@ def run(args: argparse.Namespace) -> int:
     set_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
     if not args.json:
         print(f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g} written to {args.artifact}")
+    if args.static:  # at the thresholds just chosen
+        from .. import apply_thresholds
+
+        apply_thresholds(model, chosen["tau_low"], chosen["tau_high"])
+        return _static_plan(args, adapter, model, teacher)
     return 0
 
 
@@ -53,7 +100,7 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
                                     "--target into the artifact (an unreachable target leaves it unchanged, exit 1).")
     model_arguments(calibrate, backbones, "local checkpoint or teacher folder (default: the teacher the artifact came from)")
     calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
-    calibrate.add_argument("--target", action="append", required=True, metavar="KEY=VALUE",
+    calibrate.add_argument("--target", action="append", metavar="KEY=VALUE",
                            help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
                            "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")
     calibrate.add_argument("--data", help="image folders to calibrate on (default: held-out synthetic scenes)")
@@ -64,5 +111,13 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     calibrate.add_argument("--mean-fraction", type=float, default=0.5, help="share of heads mean-pooled at each point")
     calibrate.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
     calibrate.add_argument("--device", default="cpu")
+    calibrate.add_argument("--static", action="store_true",
+                           help="then freeze each head to the mode the routed policy gives it (a static plan: no routing "
+                           "decision at inference, the router only for surrogate heads) and write it into the artifact")
+    calibrate.add_argument("--static-views", type=ints, default=[4, 8, 16],
+                           help="view counts the static plan is derived on (it must hold across lengths)")
+    calibrate.add_argument("--stability", type=float, default=0.9,
+                           help="a head is frozen to its mode if it took it in this share of the passes, else to its "
+                           "costliest frequent mode")
     calibrate.add_argument("--json", action="store_true")
     calibrate.set_defaults(func=run)

@@ -34,7 +34,7 @@ def _eval_teacher(args: argparse.Namespace, adapter: Adapter) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import wrap
+    from .. import prime_layers, wrap
     from ..evaluate.runner import evaluate, format_evaluation
 
     adapter = adapter_for(args)
@@ -44,7 +44,15 @@ def run(args: argparse.Namespace) -> int:
     views, args.samples = args.views or [4], args.samples or 4
     model, teacher = teacher_for(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)
-    if len(views) > 1:  # the compact table, with the baselines, per view count
+    static = all(layer.static_plan is not None for layer in prime_layers(model).values())
+    policy = args.policy or ("static" if static else "routed")
+    if policy == "static" and not static:
+        raise UsageError(f"--policy static: {args.artifact} has no static plan (write one with "
+                         f"`primeify calibrate --artifact {args.artifact} --static`)")
+    if len(views) > 1:
+        if policy != "routed":
+            raise UsageError("the table over several --views compares routed Prime with its baselines: drop --policy "
+                             "static, or give one view count")  # the compact table, with the baselines, per view count
         from ..evaluate.table import fidelity_table, format_fidelity_table
 
         def samples_for(count: int) -> list[dict]:
@@ -58,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     args.views = views[0]
     samples = [with_matching_truth(sample) for sample in samples_for_args(args, adapter, teacher)]
-    report = evaluate(adapter, model, samples, align=args.align, icp=args.icp, device=args.device)
+    report = evaluate(adapter, model, samples, align=args.align, icp=args.icp, device=args.device, policy=policy)
     report.update(backbone=args.backbone, artifact=str(args.artifact), data=args.data or "synthetic scenes",
                   teacher=teacher["description"])
     print(json.dumps(report, indent=2) if args.json else format_evaluation(report))
@@ -88,6 +96,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
                           help="median depth scale per frame or sequence")
     evaluate.add_argument("--icp", type=int, default=0, help="ICP iterations refining the point-cloud alignment")
     evaluate.add_argument("--seed", type=int, default=1234, help="of the sampled scenes (not the training ones)")
+    evaluate.add_argument("--policy", choices=["routed", "static"],
+                          help="how Prime runs: routed by its thresholds, or the artifact's static plan (default: the "
+                          "plan where the artifact has one)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--plot", help="write the routing-per-layer figure to this PNG (needs matplotlib)")

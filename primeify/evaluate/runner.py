@@ -52,8 +52,9 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 @torch.no_grad()
 def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any]], *, align: str = "frame", icp: int = 0,
-             device: str = "cpu", progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Evaluate a wrapped model (its routers trained) sample by sample (each ``images`` (S, 3, H, W))."""
+             device: str = "cpu", progress: Callable[[int], None] | None = None, policy: str = "routed") -> dict[str, Any]:
+    """Evaluate a wrapped model (its routers trained) sample by sample (each ``images`` (S, 3, H, W)); Prime runs
+    under ``policy``: "routed", or "static" (each layer's static plan)."""
     layer_rows: dict[str, list[dict[str, float]]] = {path: [] for path in prime_layers(model)}
     output_rows, fidelity_rows, teacher_gt, prime_gt = [], [], [], []
     mix: dict[str, dict[str, int]] = {}
@@ -61,7 +62,7 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
         images = sample["images"].unsqueeze(0).to(device)  # (1, S, 3, H, W)
         H, W = images.shape[-2:]
         teacher = run_under(adapter.forward, model, images, "exact")
-        prime = run_under(adapter.forward, model, images, "routed")
+        prime = run_under(adapter.forward, model, images, policy)
         add_counts(mix, prime.modes)
         for path, rows in layer_rows.items():
             rows.append({k: float(v) for k, v in token_fidelity(prime.layers[path], teacher.layers[path]).items()})
@@ -81,7 +82,7 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
     total = max(1, sum(heads.values()))
     return {
         "samples": len(output_rows),
-        "routing": {"mix": {k: v / total for k, v in heads.items()}, "layers": mix},
+        "routing": {"policy": policy, "mix": {k: v / total for k, v in heads.items()}, "layers": mix},
         "layer_fidelity": {path: _mean(rows) for path, rows in layer_rows.items()},
         "output_relative_error": _mean(output_rows),
         "fidelity": _mean(fidelity_rows),
@@ -93,7 +94,8 @@ def format_evaluation(report: dict[str, Any]) -> str:
     lines = [f"teacher: {report['teacher']}"] if "teacher" in report else []
     lines.append(f"{report['samples']} samples")
     mix = report["routing"]["mix"]
-    lines.append("routing mix: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items()))
+    lines.append(f"routing mix ({report['routing'].get('policy', 'routed')}): "
+                 + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items()))
     lines += ["", f"{'layer':<44} {'mean':>5} {'surr':>5} {'exact':>5} {'cosine':>8} {'rel err':>8}"]
     for path, counts in report["routing"]["layers"].items():
         fid = report["layer_fidelity"][path]
