@@ -99,7 +99,8 @@ def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path
     plan = {p: (MEAN, SURROGATE, EXACT, EXACT) for p in primeify.prime_layers(model)}
     set_static_plan(tmp_path / "a", plan, {"how": "test"})
     loaded = primeify.wrap(adapter.tiny_model(), "vggt", artifact=tmp_path / "a")
-    assert {p: layer.policy for p, layer in primeify.prime_layers(loaded).items()} == {p: StaticPolicy(m) for p, m in plan.items()}
+    policies = {p: layer.policy for p, layer in primeify.prime_layers(loaded).items()}
+    assert policies == {p: StaticPolicy(m) for p, m in plan.items()}
     meta = json.loads((tmp_path / "a" / CONFIG_NAME).read_text())
     meta["static_plan"] = {p: [0, 1] for p in plan}  # 2 heads for 4-head layers
     (tmp_path / "a" / CONFIG_NAME).write_text(json.dumps(meta))
