@@ -1,24 +1,13 @@
 #!/usr/bin/env bash
-# A GPU benchmark in one go (under 8 minutes on one H100):
-# a VGGT-1B-sized twin with random weights, bf16, MapAnything-style (aggregator in bf16, camera and
-# depth heads only), forced mix 0.5/0.42/0.08, 100 and 300 frames at 518 px, original vs Prime.
+# The GPU figures in one go (about 10 minutes on one H100): full-size VGGT (VGGT-1B's configuration, random weights:
+# with the routing mix forced, speed does not depend on the weights), bf16, camera and depth heads only
+# (MapAnything-style, points rebuilt from depth and cameras), only the layers the heads read kept (--lean), at 100,
+# 300 and 500 frames of 392 x 518: original, Prime, the floor of its mix, token merging alone and before Prime;
+# then one global layer from 16k to 131k tokens.
 set -euo pipefail
 # The device machine reaches no network: install primeify from this tree with what is there (torch included).
 python -m pip install -q --no-build-isolation --no-deps -e .
-python - <<'PY'
-import json, torch, primeify
-from primeify.adapters import get_adapter
-from primeify.bench import bench_model, format_model_bench
-from primeify.twins.vggt import VGGT
-
-adapter = get_adapter("vggt")
-model = VGGT(img_size=518).eval().cuda()          # full size: 24 global blocks, 16 heads of 64
-model.point_head = model.track_head = None          # MapAnything-style: camera and depth heads only
-primeify.wrap(model, "vggt")
-primeify.set_policy(model, "fixed", fractions=(0.5, 0.42, 0.08))
-rows = bench_model(adapter.forward, model, [100, 300], height=392, width=518,
-                   tokens_per_frame=adapter.tokens_per_frame(392, 518), device="cuda", dtype=torch.bfloat16,
-                   measure_flops=False)
-print(format_model_bench(rows))
-print(json.dumps([r.to_dict() for r in rows]))
-PY
+primeify bench --backbone vggt --size full --fractions 0.5,0.42,0.08 --device cuda --dtype bfloat16 \
+  --frames 100,300,500 --without point_head --lean --merge 0.5 --min-tokens 0 --warmup 2 --repeats 3 --no-flops
+primeify bench layer --device cuda --dtype bfloat16 --tokens 16384,32768,65536,131072 --qk-norm --rope \
+  --dim 1024 --heads 16 --fractions 0.5,0.42,0.08 --warmup 2 --repeats 5
