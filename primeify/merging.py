@@ -47,6 +47,7 @@ from .merge_plan import (
     plan_merge,
     unmerge,
 )
+from .passthrough import PassThrough
 from .spec import AttentionSpec, BoundCall
 from .surgery import WrapState, prime_layers, replace_module
 
@@ -62,7 +63,7 @@ _STATE = "primeify_merge_state"
 _OWN_CHILDREN = ("base",)
 
 
-class MergedAttention(nn.Module):
+class MergedAttention(PassThrough):
     """Token merging around one global-attention layer, called exactly like it.
 
     Args:
@@ -78,6 +79,9 @@ class MergedAttention(nn.Module):
         seed: draws which patch of each group of `DST_STRIDE` patches is an extra destination.
         path: the module's path in its model, for messages and reports.
     """
+
+    own_children = _OWN_CHILDREN
+    bypassed = "token merging (it would run on the unmerged tokens)"
 
     def __init__(self, base: nn.Module, spec: AttentionSpec, ratio: float, special: int, *,
                  tokens_per_frame: int | None = None, match: str = "tokens", protect_first_frame: bool = True,
@@ -95,18 +99,6 @@ class MergedAttention(nn.Module):
         self.last_stats: MergeStats | None = None  # what the last forward merged
         self._partitions: dict[tuple[int, int, int, torch.device], tuple[Tensor, Tensor]] = {}
         self.train(base.training)
-
-    def __getattr__(self, name: str) -> Any:
-        # Code around the layer may read the wrapped layer's attributes (num_heads, rope, ...).
-        try:
-            return super().__getattr__(name)
-        except AttributeError:
-            if name in _OWN_CHILDREN:
-                raise
-            if name.startswith("forward"):  # e.g. VGGT-Omega's forward_list: would run on the unmerged tokens
-                raise AttributeError(f"{type(self.base).__name__}.{name} is not available through MergedAttention: "
-                                     "it would bypass token merging; call the layer itself") from None
-            return getattr(self.base, name)
 
     @property
     def ratio(self) -> float:
