@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from .config import PrimeConfig, check_thresholds
 from .dropout import derive_seed
 from .errors import NonFiniteInputError
+from .passthrough import PassThrough
 from .policy import (
     EXACT,
     MEAN,
@@ -43,7 +44,7 @@ __all__ = ["PrimeAttention", "every_pair"]
 _OWN_CHILDREN = ("base", "router", "surrogate")
 
 
-class PrimeAttention(nn.Module):
+class PrimeAttention(PassThrough):
     """Routed drop-in replacement for one attention module.
 
     Args:
@@ -53,6 +54,9 @@ class PrimeAttention(nn.Module):
             the initial runtime settings (thresholds, ``min_tokens``), which then live on the layer.
         path: the module's path in its model, for error messages and reports.
     """
+
+    own_children = _OWN_CHILDREN
+    bypassed = "routing (it would run the original attention)"
 
     def __init__(self, base: nn.Module, spec: AttentionSpec, config: PrimeConfig | None = None, *, path: str = "") -> None:
         super().__init__()
@@ -80,20 +84,6 @@ class PrimeAttention(nn.Module):
         self.dropout_seeds: list[int] | None = None
         self.register_load_state_dict_pre_hook(_accept_original_keys)
         self.train(base.training)  # a wrapped eval-mode model stays in eval mode (no surrogate dropout)
-
-    def __getattr__(self, name: str) -> Any:
-        # Code around the layer may read the original's attributes (num_heads, rope, ...).
-        try:
-            return super().__getattr__(name)
-        except AttributeError:
-            if name in _OWN_CHILDREN:
-                raise
-            if name.startswith("forward"):  # e.g. VGGT-Omega's forward_list: would compute without routing
-                raise AttributeError(
-                    f"{type(self.base).__name__}.{name} is not available through PrimeAttention: it would run the "
-                    "original attention and bypass routing; call the layer itself"
-                ) from None
-            return getattr(self.base, name)
 
     @property
     def num_heads(self) -> int:
@@ -211,25 +201,38 @@ class PrimeAttention(nn.Module):
         )
 
     def _routed(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, modes: Tensor) -> Tensor:
-        """Hard routing: each mode batched over its (sample, head) pairs. Returns (B, N, H, d)."""
-        B, H, N, d = v.shape
-        y = v.new_empty(B, N, H, d)  # merged layout: the final reshape to (B, N, C) is free
-        exact_b, exact_h = (modes == EXACT).nonzero(as_tuple=True)
-        if exact_b.numel():
-            pairs = list(zip(exact_b.tolist(), exact_h.tolist()))
-            out = self._attention(*(_gather(t, pairs) for t in (q, k, v)))  # (1, E, N, d)
-            y[exact_b, :, exact_h] = out.squeeze(0)
-        sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
-        if sur_b.numel() and self.surrogate.can_write_pairs(v):  # inference: chunked, straight into y
-            self.surrogate.write_pairs(y, v, r, sur_b, sur_h)
-        elif sur_b.numel():
+        """Hard routing: each mode batched over its (sample, head) pairs. Returns (B, N, H, d).
+
+        The merged layout is written in one sequential pass that already holds the mean heads (constant over the
+        tokens), then head by head for the others: a copy into the view ``y[b, :, h]`` is several times faster on
+        the CPU than an index_put over all pairs, and the mean heads cost no strided write of their own."""
+        y = self._mean_filled(v, _pairs(modes, MEAN))  # merged layout: the final reshape to (B, N, C) is free
+        exact = _pairs(modes, EXACT)
+        if exact:
+            out = self._attention(*(_gather(t, exact) for t in (q, k, v)))  # (1, E, N, d)
+            for (b, h), head in zip(exact, out[0]):
+                y[b, :, h] = head
+        surrogate = _pairs(modes, SURROGATE)
+        if surrogate and self.surrogate.can_write_pairs(v):  # inference: chunked, straight into y
+            self.surrogate.write_pairs(y, v, r, surrogate)
+        elif surrogate:
+            sur_b, sur_h = (modes == SURROGATE).nonzero(as_tuple=True)
             qk = (q[sur_b, sur_h], k[sur_b, sur_h]) if self.surrogate.needs_qk else ()
             seeds = self.pair_seeds(sur_b, sur_h)
             y[sur_b, :, sur_h] = self.surrogate(v[sur_b, sur_h], r[sur_b, sur_h], sur_h, *qk, seeds=seeds)  # (S, N, d)
-        mean_b, mean_h = (modes == MEAN).nonzero(as_tuple=True)
-        if mean_b.numel():
-            y[mean_b, :, mean_h] = v.mean(dim=2)[mean_b, mean_h].unsqueeze(1)  # (M, 1, d) broadcast over N
         return y
+
+    @staticmethod
+    def _mean_filled(v: Tensor, mean: list[tuple[int, int]]) -> Tensor:
+        """The merged output (B, N, H, d) with each ``mean`` pair's slot holding that head's mean over the tokens;
+        the other slots are the caller's to write (zeros if there are mean pairs, uninitialised if not)."""
+        B, H, N, d = v.shape
+        if not mean:
+            return v.new_empty(B, N, H, d)
+        row = v.new_zeros(B, 1, H, d)  # one token's worth of every head's output
+        for b, h in mean:
+            row[b, 0, h] = v[b, h].mean(dim=0)
+        return row.expand(B, N, H, d).contiguous()
 
     def _static(self, q: Tensor, k: Tensor, v: Tensor, plan: StaticPolicy) -> Tensor:
         """A static plan: each mode over its heads for every sample, the router run only for the surrogate heads
@@ -306,6 +309,11 @@ class PrimeAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return f"policy={self.policy!r}"
+
+
+def _pairs(modes: Tensor, mode: int) -> list[tuple[int, int]]:
+    """(sample, head) of each pair of ``modes`` (B, H) in ``mode``, in (B, H) order."""
+    return [(b, h) for b, h in (modes == mode).nonzero().tolist()]
 
 
 def _gather(t: Tensor, pairs: list[tuple[int, int]]) -> Tensor:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["pyplot", "plot_routing", "plot_latency"]
+__all__ = ["pyplot", "plot_routing", "plot_latency", "plot_layer_scaling"]
 
 
 def pyplot() -> Any:
@@ -49,6 +49,35 @@ def plot_latency(rows: list, path: str, title: str) -> None:
     ax.plot([r.frames for r in good], [r.original_s for r in good], "o-", label="original")
     ax.plot([r.frames for r in good], [r.prime_s for r in good], "o-", label="Prime")
     ax.set(xlabel="frames", ylabel="latency (s)", title=f"{title}: full forward pass", xscale="log", yscale="log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"plot written to {path}")
+
+
+def plot_layer_scaling(results: list, path: str) -> None:
+    """`bench layer`'s sweep: seconds against tokens on log-log axes for the original, Prime and the floor, with
+    reference slopes (linear through the floor's first point, quadratic through the original's) to tell which
+    curve Prime follows. Rows that failed (out of memory) are left out.
+
+    Args:
+        results: `primeify.bench.LayerBenchResult` rows.
+        path: the PNG to write.
+    """
+    plt = pyplot()
+    good = sorted((r for r in results if r.error is None), key=lambda r: r.tokens)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for attr, label, style in (("original_s", "original", "o-"), ("prime_s", "Prime", "s-"), ("floor_s", "floor", "^-")):
+        ax.plot([r.tokens for r in good], [getattr(r, attr) for r in good], style, label=label)
+    if good:
+        n0, last = good[0].tokens, good[-1].tokens
+        for attr, power, label in (("floor_s", 1, "linear (slope 1)"), ("original_s", 2, "quadratic (slope 2)")):
+            t0 = getattr(good[0], attr)
+            ax.plot([n0, last], [t0, t0 * (last / n0) ** power], ":", color="grey" if power == 1 else "black",
+                    label=label)
+        mix = "/".join(map(str, good[0].counts))
+        ax.set_title(f"one layer, dim {good[0].dim}, {good[0].heads} heads (mean/surrogate/exact {mix})")
+    ax.set(xlabel="tokens", ylabel="seconds (median)", xscale="log", yscale="log")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -69,19 +69,19 @@ class HeadRouter(nn.Module):
 
     def pooling_weights(self, q: Tensor, heads: list[int] | None = None) -> Tensor:
         """alpha: (B, H, N) float32 (or float64) pooling weights over the query tokens of q (B, H, N, d);
-        ``heads``: q holds only these heads (a static plan's surrogate heads), in this order."""
-        w_tanh: Tensor = self.gate_tanh
-        w_sigmoid: Tensor = self.gate_sigmoid
-        w_out: Tensor = self.gate_out
-        if heads is not None:
-            w_tanh, w_sigmoid, w_out = w_tanh[heads], w_sigmoid[heads], w_out[heads]
+        ``heads``: q holds only these heads (a static plan's surrogate heads), in this order. The differentiable
+        form, which `forward` uses under autograd; inference pools without it (`_inference_pool`)."""
+        w_tanh, w_sigmoid, w_out = self._gates(heads)
         q = q.to(w_tanh.dtype)
-        if torch.is_grad_enabled():
-            gated = torch.tanh(q @ w_tanh) * torch.sigmoid(q @ w_sigmoid)  # (B, H, N, hidden)
-            logits = torch.matmul(gated, w_out.unsqueeze(-1)).squeeze(-1)  # (B, H, N)
-        else:  # inference: in place and in token chunks; autograd needs the whole temporaries
-            logits = _inference_logits(q, w_tanh, w_sigmoid, w_out)
+        gated = torch.tanh(q @ w_tanh) * torch.sigmoid(q @ w_sigmoid)  # (B, H, N, hidden)
+        logits = torch.matmul(gated, w_out.unsqueeze(-1)).squeeze(-1)  # (B, H, N)
         return logits.softmax(dim=-1, dtype=_accumulation_dtype(logits))
+
+    def _gates(self, heads: list[int] | None) -> tuple[Tensor, Tensor, Tensor]:
+        """W (H, d, h), U (H, d, h) and w (H, h) of ``heads`` (all heads for None)."""
+        if heads is None:
+            return self.gate_tanh, self.gate_sigmoid, self.gate_out
+        return self.gate_tanh[heads], self.gate_sigmoid[heads], self.gate_out[heads]
 
     def forward(self, q: Tensor, k: Tensor, heads: list[int] | None = None) -> tuple[Tensor, Tensor]:
         """Route from q, k of shape (B, H, N, d) (``heads``: of only these heads, in this order).
@@ -92,9 +92,11 @@ class HeadRouter(nn.Module):
         """
         if self.query == "mean":
             q_pool = q.mean(dim=-2, keepdim=True)  # (B, H, 1, d)
-        else:
+        elif torch.is_grad_enabled():
             alpha = self.pooling_weights(q, heads)  # (B, H, N)
             q_pool = torch.matmul(alpha.unsqueeze(-2).to(q.dtype), q)  # (B, H, 1, d)
+        else:  # inference: in place, in token chunks, one pass over q; autograd needs the whole temporaries
+            q_pool = _inference_pool(q, *self._gates(heads))  # (B, H, 1, d)
         logits = torch.matmul(q_pool, k.transpose(-1, -2)).squeeze(-2)  # (B, H, N)
         r = (logits.to(_accumulation_dtype(logits)) / math.sqrt(self.head_dim)).softmax(dim=-1)
         return r, r.amax(dim=-1)
@@ -103,30 +105,40 @@ class HeadRouter(nn.Module):
         return f"heads={self.num_heads}, head_dim={self.head_dim}, hidden={self.hidden}"
 
 
-def _inference_logits(q: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor) -> Tensor:
-    """The gating logits w . (tanh(W q_i) * sigmoid(U q_i)), (B, H, N), without autograd.
+def _inference_pool(q: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor) -> Tensor:
+    """The pooled query sum_i alpha_i q_i, (B, H, 1, d) in q's dtype, without autograd and in one pass over q.
 
-    Both gates come from one matmul and one in-place tanh: sigmoid(u) = (1 + tanh(u / 2)) / 2, so U is
-    halved and t (1 + tanh(U q / 2)) meets w / 2. On the CPU the tokens go chunk by chunk through one
-    buffer (`token_chunks`), so the (B, H, N, 2h) gates never exist at once.
+    Both gates come from one matmul and one in-place tanh: sigmoid(u) = (1 + tanh(u / 2)) / 2, so U is halved
+    and t (1 + tanh(U q / 2)) meets w / 2. On the CPU the tokens go chunk by chunk through one buffer
+    (`token_chunks`), so the (B, H, N, 2h) gates never exist at once, and the softmax over the tokens runs
+    online (a running maximum rescales the partial sums), so each chunk of q is pooled while in cache.
 
     Args:
-        q: (B, H, N, d) queries in the parameters' dtype.
+        q: (B, H, N, d) queries.
         w_tanh, w_sigmoid: (H, d, h) W and U of q's heads.
         w_out: (H, h) w of q's heads.
     """
-    B, H, N, _ = q.shape
-    h = w_out.shape[-1]
-    gates = torch.cat([w_tanh, w_sigmoid * 0.5], dim=-1)  # (H, d, 2h)
-    out = (w_out * 0.5).unsqueeze(-1)  # (H, h, 1)
-    chunks = token_chunks(N, B * H * 2 * h * q.element_size(), q.device)
-    buffer = q.new_empty(B * H * (chunks[0].stop - chunks[0].start) * 2 * h)
-    logits = []
+    B, H, N, d = q.shape
+    h, dtype, acc = w_out.shape[-1], w_out.dtype, _accumulation_dtype(q)
+    gates = torch.cat([w_tanh, w_sigmoid * 0.5], dim=-1).transpose(-1, -2)  # (H, 2h, d): tokens along the columns
+    out = (w_out * 0.5).unsqueeze(-2)  # (H, 1, h)
+    chunks = token_chunks(N, B * H * 2 * h * w_out.element_size(), q.device)
+    buffer = q.new_empty(B * H * 2 * h * (chunks[0].stop - chunks[0].start), dtype=dtype)
+    peak = q.new_full((B, H, 1), float("-inf"), dtype=acc)  # running maximum of the logits
+    total = q.new_zeros(B, H, 1, dtype=acc)  # sum of exp(logit - peak)
+    pooled = q.new_zeros(B, H, 1, d, dtype=acc)  # sum of exp(logit - peak) q_i
     for chunk in chunks:
-        a = scratch(buffer, B, H, chunk.stop - chunk.start, 2 * h)  # (B, H, n, 2h)
-        t, u = torch.matmul(q[:, :, chunk], gates, out=a).tanh_().split(h, dim=-1)  # (B, H, n, h) each
-        logits.append(torch.matmul(t.addcmul_(t, u), out).squeeze(-1))  # t (1 + u) = 2 tanh(Wq) sigmoid(Uq)
-    return torch.cat(logits, dim=-1)  # (B, H, N)
+        q_chunk = q[:, :, chunk]  # (B, H, n, d)
+        a = scratch(buffer, B, H, 2 * h, chunk.stop - chunk.start)  # (B, H, 2h, n)
+        t, u = torch.matmul(gates, q_chunk.to(dtype).transpose(-1, -2), out=a).tanh_().split(h, dim=-2)  # (B, H, h, n)
+        logits = torch.matmul(out, t.addcmul_(t, u)).squeeze(-2).to(acc)  # (B, H, n): t (1 + u) = 2 tanh(Wq) sigmoid(Uq)
+        new_peak = torch.maximum(peak, logits.amax(dim=-1, keepdim=True))
+        rescale = (peak - new_peak).exp()  # (B, H, 1); 0 before the first chunk
+        weights = (logits - new_peak).exp()  # (B, H, n)
+        total = total * rescale + weights.sum(dim=-1, keepdim=True)
+        pooled = pooled * rescale.unsqueeze(-1) + torch.matmul(weights.unsqueeze(-2).to(q.dtype), q_chunk).to(acc)
+        peak = new_peak
+    return (pooled / total.unsqueeze(-1)).to(q.dtype)
 
 
 def _accumulation_dtype(t: Tensor) -> torch.dtype:

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .chunks import scratch, token_chunks
 from .dropout import seeded_dropout
 
 __all__ = ["SurrogateAttention"]
@@ -130,6 +131,53 @@ class SurrogateAttention(nn.Module):
         gamma = torch.sigmoid(gamma) if torch.is_grad_enabled() else gamma.sigmoid_()  # in place when inferring
         delta = torch.baddbmm(bias[:, 1:2], delta_hidden, self.fc2_delta[heads])  # (P, N, d)
         return torch.addcmul(context, gamma, delta).to(out_dtype)  # (P, N, d)
+
+    def can_write_pairs(self, v: Tensor) -> bool:
+        """Whether `write_pairs` computes this surrogate for values like ``v``: the MLP kind (its ablations
+        included) at inference (no autograd, no dropout), with v in the parameters' dtype (`forward` would convert it)."""
+        return self.kind == "mlp" and not self.training and not torch.is_grad_enabled() and v.dtype == self.fc1_v.dtype
+
+    def write_pairs(self, out: Tensor, v: Tensor, r: Tensor, pairs: list[tuple[int, int]]) -> None:
+        """`forward` of a layer's (sample, head) ``pairs`` at inference, written into the layer's merged output.
+
+        The values of ``forward(v[pairs], r[pairs], heads)`` (where `can_write_pairs`), without its whole-sequence
+        intermediates: the pairs' values are never gathered whole, and on the CPU the MLP runs token chunk by
+        token chunk (`token_chunks`) through buffers that stay in cache, each chunk's outputs written straight
+        into ``out``.
+
+        Args:
+            out: (B, N, H, d) the layer's merged head outputs; the pairs' slots ``out[b, :, h]`` are written.
+            v: (B, H, N, d) values of all heads (any strides, e.g. views into the fused qkv output).
+            r: (B, H, N) routing vectors of all heads.
+            pairs: (sample, head) of each pair.
+        """
+        N, d = v.shape[2:]
+        heads = torch.tensor([h for _, h in pairs], device=v.device)  # (P,) head of each pair
+        if self.context == "mean":
+            context = torch.stack([v[b, h].mean(dim=0, keepdim=True) for b, h in pairs])  # (P, 1, d)
+        else:  # C_h = r_h V_h, each from the strided view: no gathered copy of V
+            context = torch.stack([r[b, h, None].to(v.dtype) @ v[b, h] for b, h in pairs])  # (P, 1, d)
+        if not self.residual:
+            for (b, h), c in zip(pairs, context):
+                out[b, :, h] = c  # (1, d) broadcast over N
+            return
+        P, h2 = len(pairs), 2 * self.hidden
+        per_head = torch.baddbmm(self.fc1_bias[heads].unsqueeze(1), context, self.fc1_c[heads])  # (P, 1, 2h)
+        fc1_v, fc2_gamma, fc2_delta = self.fc1_v[heads], self.fc2_gamma[heads], self.fc2_delta[heads]
+        bias = self.fc2_bias[heads]  # (P, 2, d)
+        chunks = token_chunks(N, P * h2 * v.element_size(), v.device)
+        longest = chunks[0].stop - chunks[0].start
+        buffers = [v.new_empty(P * longest * width) for width in (d, h2, d)]
+        for chunk in chunks:
+            n = chunk.stop - chunk.start
+            values, hidden, delta = (scratch(b, P, n, width) for b, width in zip(buffers, (d, h2, d)))
+            torch.stack([v[b, h, chunk] for b, h in pairs], out=values)  # (P, n, d): strided views, copied once
+            torch.ops.aten.gelu_(torch.baddbmm(per_head, values, fc1_v, out=hidden))  # (P, n, 2h), in place
+            gamma_hidden, delta_hidden = hidden.split(self.hidden, dim=-1)  # (P, n, h) each
+            gamma = torch.baddbmm(bias[:, 0:1], gamma_hidden, fc2_gamma, out=values).sigmoid_()  # (P, n, d): v is spent
+            torch.baddbmm(bias[:, 1:2], delta_hidden, fc2_delta, out=delta)  # (P, n, d)
+            for i, (b, h) in enumerate(pairs):
+                torch.addcmul(context[i], gamma[i], delta[i], out=out[b, chunk, h])  # (n, d)
 
     def extra_repr(self) -> str:
         return f"heads={self.num_heads}, head_dim={self.head_dim}, hidden={self.hidden}"

@@ -47,9 +47,11 @@ class FloorAttention(nn.Module):
         q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
         y = v.new_zeros(B, N, v.shape[1], v.shape[3])  # (B, N, H, d)
         if self.exact:
-            e = self.exact
-            out = F.scaled_dot_product_attention(q[:, :e], k[:, :e], v[:, :e], scale=self.spec.scale(self.base))
-            y[:, :, :e] = out.transpose(1, 2)  # (B, N, E, d)
+            # Contiguous first, as Prime's exact path gathers them: on the CPU the flash kernel runs a third slower
+            # on strided views into the fused qkv output, which would inflate the floor.
+            q, k, v = (t[:, : self.exact].contiguous() for t in (q, k, v))  # (B, E, N, d) each
+            out = F.scaled_dot_product_attention(q, k, v, scale=self.spec.scale(self.base))
+            y[:, :, : self.exact] = out.transpose(1, 2)  # (B, N, E, d)
         return self.spec.project(self.base, y.reshape(B, N, C))
 
     def extra_repr(self) -> str:

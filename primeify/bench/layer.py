@@ -1,69 +1,69 @@
-"""`primeify bench layer`: one global-attention layer, original vs Prime vs the floor.
+"""`primeify bench layer`: one global-attention layer, original vs Prime vs the floor, token count by token count.
 
-The floor is the work no routed layer can avoid: the q/k/v projection, exact attention for the
-exact heads only, and the output projection. The gap between the Prime layer and the floor is
-primeify's own overhead (router, surrogate, mean pooling, q/k norm and RoPE on all heads,
-gathers and merge); the gap between the original and the floor is what routing can win.
+The floor is `FloorAttention` (the same definition `bench` uses for whole models): the q/k/v projection of
+every head with the layer's q/k norm and RoPE (the router reads every head's q and k), exact attention for
+the exact heads only, and the output projection. The gap between the Prime layer and the floor is
+primeify's own overhead (router, surrogate, mean pooling, gathers and merge); the gap between the original
+and the floor is what routing can win. Over a sweep of token counts the floor grows linearly plus the exact
+heads' quadratic share, the original quadratically with every head: `loglog_slopes` says which one Prime follows.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
-import torch.nn.functional as F
-from torch import Tensor
 
 from ..attention import PrimeAttention
 from ..policy import FixedPolicy, split_counts
 from ..reference import ReferenceAttention, grid_positions
 from ..spec import AttentionSpec
+from .floor import FloorAttention
+from .model import _is_oom
 from .timing import median_times
 
-__all__ = ["LayerBenchResult", "bench_layer", "format_layer_bench", "crossover"]
+__all__ = ["LayerBenchResult", "bench_layer", "format_layer_bench", "crossover", "loglog_slopes", "VARIANTS"]
+
+VARIANTS = ("original", "prime", "floor")
 
 
 @dataclass
 class LayerBenchResult:
+    """One token count of `bench_layer`: median seconds of each variant, or the error that stopped the row."""
+
     tokens: int
     dim: int
     heads: int
     counts: tuple[int, int, int]  # heads per mode (mean, surrogate, exact)
-    original_s: float
-    prime_s: float
-    floor_s: float
+    original_s: float | None = None
+    prime_s: float | None = None
+    floor_s: float | None = None  # FloorAttention at the fixed policy's exact-head count
+    error: str | None = None  # e.g. out of memory: no timings
 
     @property
-    def speedup(self) -> float:
-        return self.original_s / self.prime_s
+    def speedup(self) -> float | None:
+        return self.original_s / self.prime_s if self.original_s and self.prime_s else None
 
     @property
-    def over_floor(self) -> float:
-        return self.prime_s / self.floor_s
+    def over_floor(self) -> float | None:
+        """Prime's time over the floor's: 1 would be no overhead at all."""
+        return self.prime_s / self.floor_s if self.prime_s and self.floor_s else None
 
-    def to_dict(self) -> dict:
+    @property
+    def floor_speedup(self) -> float | None:
+        """The original's time over the floor's: the most routing could give at this mix."""
+        return self.original_s / self.floor_s if self.original_s and self.floor_s else None
+
+    def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "prime_over_floor": self.over_floor,
-                "floor_speedup": self.original_s / self.floor_s}
-
-
-def _floor(base: ReferenceAttention, n_exact: int):
-    """q/k/v projection, SDPA over the first n_exact heads, output projection; nothing else."""
-
-    def run(x: Tensor) -> Tensor:
-        B, N, C = x.shape
-        H, d = base.num_heads, base.head_dim
-        qkv = base.qkv(x).view(B, N, 3, H, d)
-        q, k, v = (qkv[:, :, i, :n_exact].transpose(1, 2) for i in range(3))  # (B, E, N, d) each
-        y = x.new_zeros(B, N, H, d)
-        if n_exact:
-            y[:, :, :n_exact] = F.scaled_dot_product_attention(q, k, v).transpose(1, 2)
-        return base.proj(y.reshape(B, N, C))
-
-    return run
+                "floor_speedup": self.floor_speedup}
 
 
 def bench_layer(
-    tokens: int,
+    tokens: list[int],
     *,
     dim: int = 1024,
     heads: int = 16,
@@ -75,43 +75,107 @@ def bench_layer(
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
     seed: int = 0,
-) -> LayerBenchResult:
-    """Time one layer of ``tokens`` tokens three ways in the same run (median after warm-up)."""
+    log: Callable[[LayerBenchResult], None] | None = None,
+) -> list[LayerBenchResult]:
+    """Time one layer at each token count three ways in the same run (median after warm-up, round-robin).
+
+    A token count that runs out of memory gives a row with ``error`` set; the rows measured before it are kept
+    and the sweep goes on.
+
+    Args:
+        tokens: the sequence lengths to measure, in order.
+        dim: model width C.
+        heads: attention heads H.
+        fractions: the fixed policy's head fractions (mean, surrogate, exact).
+        qk_norm: per-head LayerNorm on q and k (as VGGT), in all three variants.
+        rope: 2-D RoPE on q and k (as VGGT, Pi3), in all three variants.
+        warmup: untimed calls of each variant first.
+        repeats: timed calls of each variant (the median is reported).
+        device: where to run.
+        dtype: of the weights and the input.
+        seed: of the weights and the input.
+        log: called with each row as soon as it is measured.
+    """
     torch.manual_seed(seed)
     base = ReferenceAttention(dim, heads, qk_norm=qk_norm, rope=rope, device=device, dtype=dtype).eval()
     prime = PrimeAttention(base, AttentionSpec()).eval()
     policy = FixedPolicy(fractions)
     prime.policy = policy
     counts = split_counts(heads, policy.fractions)
-    side = max(1, int(tokens**0.5))
+    floor = FloorAttention(prime, counts[2]).eval()
+    variants = {"original": base, "prime": prime, "floor": floor}
+    rows = []
+    for n in tokens:
+        row = LayerBenchResult(n, dim, heads, counts)
+        try:
+            x, pos = _inputs(n, dim, rope, device, dtype)
+            with torch.inference_mode():
+                times = median_times({name: _call(module, x, pos) for name, module in variants.items()},
+                                     warmup=warmup, repeats=repeats, device=device)
+            row.original_s, row.prime_s, row.floor_s = (times[name] for name in VARIANTS)
+        except Exception as exc:  # noqa: BLE001 - an out-of-memory row is reported, the others kept
+            if not _is_oom(exc):
+                raise
+            row.error = f"out of memory ({type(exc).__name__})"
+            if torch.device(device).type == "cuda":
+                torch.cuda.empty_cache()
+        rows.append(row)
+        if log is not None:
+            log(row)
+    return rows
+
+
+def _inputs(tokens: int, dim: int, rope: bool, device: str, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """x (1, N, C) and, with RoPE, the positions (1, N, 2) of a near-square patch grid."""
     x = torch.randn(1, tokens, dim, device=device, dtype=dtype)
+    side = max(1, int(tokens**0.5))
     pos = grid_positions(1, 1, side, tokens // side + 1)[:, :tokens].to(device) if rope else None
-    floor = _floor(base, counts[2])
-    with torch.inference_mode():
-        times = median_times(
-            {"original": lambda: base(x, pos=pos), "prime": lambda: prime(x, pos=pos), "floor": lambda: floor(x)},
-            warmup=warmup, repeats=repeats, device=device,
-        )
-    return LayerBenchResult(tokens, dim, heads, counts, times["original"], times["prime"], times["floor"])
+    return x, pos
 
 
-def format_layer_bench(results: list[LayerBenchResult]) -> str:
-    header = (f"{'tokens':>7} {'heads m/s/e':>12} {'original s':>11} {'prime s':>9} {'floor s':>9} "
-              f"{'speedup':>8} {'prime/floor':>12} {'floor speedup':>14}")
-    lines = [header, "-" * len(header)]
+def _call(module: torch.nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> Callable[[], object]:
+    return lambda: module(x, pos=pos)
+
+
+def loglog_slopes(results: list[LayerBenchResult]) -> dict[str, float | None]:
+    """Least-squares slope of log(seconds) against log(tokens) of each variant over the measured rows.
+
+    About 1 is linear in the tokens, 2 quadratic; None with fewer than two distinct token counts measured.
+    """
+    slopes: dict[str, float | None] = {}
+    for name in VARIANTS:
+        points = [(math.log(r.tokens), math.log(t)) for r in results if (t := getattr(r, f"{name}_s"))]
+        xs = [p[0] for p in points]
+        if len(set(xs)) < 2:
+            slopes[name] = None
+            continue
+        mx, my = sum(xs) / len(xs), sum(p[1] for p in points) / len(points)
+        slopes[name] = sum((x - mx) * (y - my) for x, y in points) / sum((x - mx) ** 2 for x in xs)
+    return slopes
+
+
+def _cell(value: float | None, width: int, spec: str, unit: str = "") -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:{spec}}{unit}".rjust(width)
+
+
+def format_layer_bench(results: list[LayerBenchResult], header: bool = True) -> str:
+    title = (f"{'tokens':>7} {'heads m/s/e':>12} {'original s':>11} {'prime s':>9} {'floor s':>9} "
+             f"{'speedup':>8} {'prime/floor':>12} {'floor speedup':>14}  note")
+    lines = [title, "-" * len(title)] if header else []
     for r in results:
         mix = "/".join(map(str, r.counts))
-        lines.append(f"{r.tokens:>7} {mix:>12} {r.original_s:>11.4f} {r.prime_s:>9.4f} {r.floor_s:>9.4f} "
-                     f"{r.speedup:>7.2f}x {r.over_floor:>11.2f}x {r.original_s / r.floor_s:>13.2f}x")
-    return "\n".join(lines)
+        lines.append(f"{r.tokens:>7} {mix:>12} {_cell(r.original_s, 11, '.4f')} {_cell(r.prime_s, 9, '.4f')} "
+                     f"{_cell(r.floor_s, 9, '.4f')} {_cell(r.speedup, 8, '.2f', 'x')} "
+                     f"{_cell(r.over_floor, 12, '.2f', 'x')} {_cell(r.floor_speedup, 14, '.2f', 'x')}  {r.error or ''}")
+    return "\n".join(line.rstrip() for line in lines)
 
 
 def crossover(results: list[LayerBenchResult]) -> int | None:
     """The smallest measured token count from which Prime is faster than the original at every
     larger measured count: the ``min_tokens`` to configure. None if it never pays."""
     best = None
-    for r in sorted(results, key=lambda r: r.tokens, reverse=True):
-        if r.prime_s >= r.original_s:
+    for r in sorted((r for r in results if r.error is None), key=lambda r: r.tokens, reverse=True):
+        if r.prime_s is None or r.original_s is None or r.prime_s >= r.original_s:
             break
         best = r.tokens
     return best

@@ -110,28 +110,38 @@ def run_layer(args: argparse.Namespace) -> int:
     import torch
 
     from ..bench import bench_layer, format_layer_bench
-    from ..bench.layer import crossover
+    from ..bench.layer import crossover, loglog_slopes
 
     if args.dim % args.heads:
         raise UsageError(f"--dim {args.dim} is not divisible by --heads {args.heads}")
+    if args.repeats < 1 or args.warmup < 0:
+        raise UsageError(f"--repeats must be >= 1 and --warmup >= 0, got {args.repeats} and {args.warmup}")
+    if args.plot:
+        from ..plots import pyplot
+
+        pyplot()  # without matplotlib, fail now rather than after the sweep
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
-    results = []
-    for tokens in args.tokens:
-        results.append(bench_layer(tokens, dim=args.dim, heads=args.heads, fractions=args.fractions,
-                                   qk_norm=args.qk_norm, rope=args.rope, warmup=args.warmup, repeats=args.repeats,
-                                   device=args.device, dtype=dtype))
-        if not args.json:
-            table = format_layer_bench(results[-1:])
-            print(table if len(results) == 1 else table.splitlines()[-1], flush=True)
-    point = crossover(results)
+    if not args.json:
+        print(format_layer_bench([]), flush=True)
+    results = bench_layer(args.tokens, dim=args.dim, heads=args.heads, fractions=args.fractions, qk_norm=args.qk_norm,
+                          rope=args.rope, warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
+                          log=None if args.json else (lambda r: print(format_layer_bench([r], header=False), flush=True)))
+    point, slopes = crossover(results), loglog_slopes(results)
     if args.json:
         print(json.dumps({"device": args.device, "threads": torch.get_num_threads(), "fractions": args.fractions,
-                          "crossover_tokens": point, "results": [r.to_dict() for r in results]}, indent=2))
+                          "crossover_tokens": point, "loglog_slopes": slopes, "results": [r.to_dict() for r in results]},
+                         indent=2))
     else:
         print(f"\n{args.device}, {torch.get_num_threads()} threads, {args.dtype}; median of {args.repeats} after "
-              f"{args.warmup} warm-up; floor = q/k/v + exact heads only + proj")
+              f"{args.warmup} warm-up; floor = q/k/v of all heads (with their norm and RoPE) + exact heads only + proj")
+        print("log-log slope over the sweep (1: linear in the tokens, 2: quadratic): "
+              + ", ".join(f"{name} {'-' if slope is None else f'{slope:.2f}'}" for name, slope in slopes.items()))
         print(f"crossover: Prime is faster from {point} tokens on (set surgery.min_tokens={point})" if point else
               "crossover: Prime is not faster at any measured token count; measure longer sequences")
+    if args.plot:
+        from ..plots import plot_layer_scaling
+
+        plot_layer_scaling(results, args.plot)
     return 0
 
 
@@ -182,9 +192,11 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
                        help="head fractions mean,surrogate,exact")
     layer.add_argument("--qk-norm", action="store_true", help="per-head LayerNorm on q and k (as VGGT)")
     layer.add_argument("--rope", action="store_true", help="2-D RoPE on q and k (as VGGT, Pi3)")
-    layer.add_argument("--warmup", type=int, default=1)
-    layer.add_argument("--repeats", type=int, default=5)
+    layer.add_argument("--warmup", type=int, default=1, help="untimed calls of each variant per token count")
+    layer.add_argument("--repeats", type=int, default=5, help="timed calls of each variant per token count (median); "
+                       "1 keeps a sweep to 64k tokens on a CPU within reach (the original alone takes minutes there)")
     layer.add_argument("--device", default="cpu")
     layer.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     layer.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    layer.add_argument("--plot", help="write a log-log plot of seconds against tokens to this PNG (needs matplotlib)")
     layer.set_defaults(func=run_layer)
