@@ -13,7 +13,11 @@ from torch import nn
 
 from ..adapters import Adapter, get_adapter
 
-__all__ = ["BenchModel", "prepare_bench"]
+__all__ = ["BenchModel", "BenchSetupError", "prepare_bench"]
+
+
+class BenchSetupError(ValueError):
+    """A combination of settings that cannot be measured (the command line reports it as a usage error)."""
 
 
 @dataclass
@@ -57,19 +61,19 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
             patches).
 
     Raises:
-        ValueError: a combination that cannot be measured, named with its fix.
+        BenchSetupError: a combination that cannot be measured, named with its fix.
     """
     from .. import set_policy, wrap
     from ..surgery import prime_layers
     from ..teachers.source import resolve_teacher
 
     if (artifact is None) == (fractions is None):
-        raise ValueError("give exactly one of --artifact DIR (trained routers) or --fractions m,s,e (forced routing mix)")
+        raise BenchSetupError("give exactly one of --artifact DIR (trained routers) or --fractions m,s,e (forced routing mix)")
     if size is not None and (weights is not None or artifact is not None):
-        raise ValueError("--size builds a published configuration with random weights: drop --weights and --artifact")
+        raise BenchSetupError("--size builds a published configuration with random weights: drop --weights and --artifact")
     adapter = get_adapter(backbone, preset=preset)
     if not isinstance(adapter, Adapter):
-        raise ValueError(f"--backbone {backbone} is surgery-only: primeify cannot run it on its own")
+        raise BenchSetupError(f"--backbone {backbone} is surgery-only: primeify cannot run it on its own")
     if size is not None:
         model, description = adapter.full_model(size)
         kind, resolution = "size", None
@@ -85,7 +89,8 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
     children = [name for name, _ in model.named_children()]
     for name in without:  # e.g. MapAnything-style VGGT: point_head,track_head skipped (world points from depth)
         if name not in children:
-            raise ValueError(f"--without {name}: the model has no top-level module of that name; it has {', '.join(children)}")
+            raise BenchSetupError(f"--without {name}: the model has no top-level module of that name; "
+                                  f"it has {', '.join(children)}")
         setattr(model, name, None)
     if artifact is not None:
         wrap(model, backbone, artifact=artifact)
@@ -101,7 +106,7 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
     if height is None or width is None:
         if kind in ("checkpoint", "size"):
             if adapter.default_resolution is None:
-                raise ValueError(f"--backbone {backbone} has no default resolution: pass --height and --width")
+                raise BenchSetupError(f"--backbone {backbone} has no default resolution: pass --height and --width")
             height, width = adapter.default_resolution
         else:
             height, width = resolution or (4 * adapter.patch_size,) * 2

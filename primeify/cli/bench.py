@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from ..bench import bench_model, format_model_bench
     from ..bench.dtype import resolve_dtype
     from ..bench.model import calibrated_min_tokens
-    from ..bench.setup import prepare_bench
+    from ..bench.setup import BenchSetupError, prepare_bench
 
     if args.backbone is None:
         raise UsageError("bench needs --backbone NAME (or `bench layer` for a single layer)")
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     settings = _settings(args)
     try:
         bench = prepare_bench(**settings)
-    except ValueError as exc:
+    except BenchSetupError as exc:  # other errors (a checkpoint that cannot be read, ...) are reported as such
         raise UsageError(str(exc)) from None
     calibrate = args.min_tokens == "auto"
     cpu = torch.device(args.device).type == "cpu"
