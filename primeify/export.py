@@ -55,8 +55,7 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     ``tuned_base`` adds base weights that distillation tuned (``<target>.base.qkv.weight``, ...), while the
     model holds the original ones: the fingerprint is of the original weights, which the artifact loads onto.
     """
-    from .merging import check_not_merged
-    from .surgery import WrapState, prime_layers
+    from .surgery import WrapState, check_not_merged, prime_layers
 
     check_not_merged(model, "saved")  # the artifact's targets are the layers' paths without merging
     layers = prime_layers(model, required=True)
@@ -212,8 +211,7 @@ def read_artifact(path: str | Path) -> Artifact:
 
 def load(model: nn.Module, path: str | Path) -> nn.Module:
     """Bring an artifact back: wraps a plain model, or loads into an already wrapped one."""
-    from .merging import check_not_merged
-    from .surgery import WrapState, prime_layers, wrap
+    from .surgery import WrapState, check_not_merged, prime_layers, wrap
 
     check_not_merged(model, "loaded into")
     layers = prime_layers(model)

@@ -49,7 +49,7 @@ from .merge_plan import (
 )
 from .passthrough import PassThrough
 from .spec import AttentionSpec, BoundCall
-from .surgery import WrapState, prime_layers, replace_module
+from .surgery import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
 
 if TYPE_CHECKING:  # the adapters import primeify's modules: imported at call time
     from primeify.adapters import Adapter, SurgeryAdapter
@@ -59,7 +59,7 @@ __all__ = ["MergedAttention", "MergePlan", "MergeStats", "MATCH_METRICS", "DST_S
            "check_not_merged", "merging_report", "format_merging_report"]
 
 MATCH_METRICS = ("tokens", "keys")
-_STATE = "primeify_merge_state"
+_STATE = MERGE_STATE
 _OWN_CHILDREN = ("base",)
 
 
@@ -240,15 +240,6 @@ def merged_layers(model: nn.Module, *, required: bool = False) -> dict[str, Merg
     if required and not layers:
         raise MergingError(f"{type(model).__name__} holds no token-merging layer; call primeify.merge_tokens(model, ratio)")
     return layers
-
-
-def check_not_merged(model: nn.Module, action: str) -> None:
-    """Raise `MergingError` if ``model`` holds token-merging layers, which ``action`` (say "wrapped") must not see:
-    they move the layers they wrap one level down (``<target>.base``)."""
-    if merged_layers(model) or hasattr(model, _STATE):
-        raise MergingError(f"{type(model).__name__} holds token-merging layers and cannot be {action} as it is: call "
-                           "primeify.unmerge_tokens(model) first (and merge_tokens again after: merging goes around "
-                           "the wrapped layers and has no weights)")
 
 
 def merge_tokens(

@@ -19,12 +19,12 @@ from torch import nn
 
 from .attention import PrimeAttention
 from .config import PrimeConfig
-from .errors import AlreadyWrappedError, NotWrappedError
+from .errors import AlreadyWrappedError, MergingError, NotWrappedError
 from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 
 __all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
-           "prime_layers", "min_tokens_set_to", "replace_module"]
+           "prime_layers", "min_tokens_set_to", "replace_module", "check_not_merged", "MERGE_STATE"]
 
 
 @dataclass
@@ -68,7 +68,6 @@ def wrap(
     from primeify.adapters import detect_adapter, get_adapter, resolve_targets
 
     from .export import read_artifact
-    from .merging import check_not_merged
 
     check_not_merged(model, "wrapped")  # merging goes around the wrapped layers, not inside them
     if prime_layers(model) or hasattr(model, "primeify_state"):
@@ -226,6 +225,18 @@ def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int) -> Iterator[
     finally:
         for layer, old in zip(layers, saved):
             layer.set_min_tokens(old)
+
+
+MERGE_STATE = "primeify_merge_state"  # what `primeify.merging.merge_tokens` leaves on a model it merged
+
+
+def check_not_merged(model: nn.Module, action: str) -> None:
+    """Raise `MergingError` if ``model`` holds token-merging layers, which ``action`` (say "wrapped") must not see:
+    they move the layers they wrap one level down (``<target>.base``)."""
+    if hasattr(model, MERGE_STATE):
+        raise MergingError(f"{type(model).__name__} holds token-merging layers and cannot be {action} as it is: call "
+                           "primeify.unmerge_tokens(model) first (and merge_tokens again after: merging goes around "
+                           "the wrapped layers and has no weights)")
 
 
 def replace_module(model: nn.Module, path: str, module: nn.Module) -> None:
