@@ -23,7 +23,7 @@ from ..reference import ReferenceAttention, grid_positions
 from ..spec import AttentionSpec
 from .floor import FloorAttention
 from .model import _is_oom
-from .timing import median_times
+from .timing import median_times, ratio
 
 __all__ = ["LayerBenchResult", "bench_layer", "format_layer_bench", "crossover", "loglog_slopes", "VARIANTS"]
 
@@ -45,17 +45,17 @@ class LayerBenchResult:
 
     @property
     def speedup(self) -> float | None:
-        return self.original_s / self.prime_s if self.original_s and self.prime_s else None
+        return ratio(self.original_s, self.prime_s)
 
     @property
     def over_floor(self) -> float | None:
         """Prime's time over the floor's: 1 would be no overhead at all."""
-        return self.prime_s / self.floor_s if self.prime_s and self.floor_s else None
+        return ratio(self.prime_s, self.floor_s)
 
     @property
     def floor_speedup(self) -> float | None:
         """The original's time over the floor's: the most routing could give at this mix."""
-        return self.original_s / self.floor_s if self.original_s and self.floor_s else None
+        return ratio(self.original_s, self.floor_s)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "prime_over_floor": self.over_floor,

@@ -29,6 +29,7 @@ from ..policy import MODE_NAMES
 from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
+from .timing import ratio, sync
 
 __all__ = ["ModelBenchRow", "bench_model", "bench_images", "calibrated_min_tokens", "format_model_bench", "Swapper",
            "MemoryProbe"]
@@ -59,25 +60,25 @@ class ModelBenchRow:
 
     @property
     def speedup(self) -> float | None:
-        return self.original_s / self.prime_s if self.original_s and self.prime_s else None
+        return ratio(self.original_s, self.prime_s)
 
     @property
     def merge_speedup(self) -> float | None:
-        return self.original_s / self.merge_s if self.original_s and self.merge_s else None
+        return ratio(self.original_s, self.merge_s)
 
     @property
     def prime_merge_speedup(self) -> float | None:
-        return self.original_s / self.prime_merge_s if self.original_s and self.prime_merge_s else None
+        return ratio(self.original_s, self.prime_merge_s)
 
     @property
     def limit(self) -> float | None:
         """The floor's speedup: the most any Prime layer could give at this mix (Amdahl)."""
-        return self.original_s / self.floor_s if self.original_s and self.floor_s else None
+        return ratio(self.original_s, self.floor_s)
 
     @property
     def of_limit(self) -> float | None:
         """Prime's speedup as a share of the limit."""
-        return self.floor_s / self.prime_s if self.floor_s and self.prime_s else None
+        return ratio(self.floor_s, self.prime_s)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "limit": self.limit, "of_limit": self.of_limit,
@@ -173,10 +174,10 @@ def bench_model(
             times: dict[str, list[float]] = {name: [] for name in ("original", "prime", "floor", *swap.merged)}
             for i in range(warmup + repeats):
                 for which in times:
-                    _sync(device_t)
+                    sync(device_t)
                     began = time.perf_counter()
                     run(which)
-                    _sync(device_t)
+                    sync(device_t)
                     if i >= warmup:
                         times[which].append(time.perf_counter() - began)
             median = {name: statistics.median(t) for name, t in times.items()}
@@ -244,11 +245,6 @@ def _measure_extras(row: ModelBenchRow, run: Callable[[str], None], forward: Cal
     if flops:
         row.original_flops = count_flops(lambda: run("original"))
         row.prime_flops = count_flops(lambda: run("prime"))
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> str:
