@@ -23,6 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..attention import PrimeAttention
 from ..compare import heads_per_mode
 from ..merging import MergedAttention
 from ..policy import MODE_NAMES
@@ -96,9 +97,9 @@ class Swapper:
         self.floors: dict[str, nn.Module] = {}
         self.merged: dict[str, dict[str, MergedAttention]] = {}
         if merge is not None:
-            ratio, special, tokens = merge
+            merge_ratio, special, tokens = merge
             for name, inner in (("merge", self.originals), ("prime+merge", self.primes)):
-                self.merged[name] = {path: MergedAttention(module, self.primes[path].spec, ratio, special,
+                self.merged[name] = {path: MergedAttention(module, self.primes[path].spec, merge_ratio, special,
                                                            tokens_per_frame=tokens, path=path)
                                      for path, module in inner.items()}
 
@@ -107,10 +108,11 @@ class Swapper:
         self.floors = {path: FloorAttention(layer, exact_heads(layer)) for path, layer in self.primes.items()}
 
     def use(self, which: str) -> None:
-        variants: dict[str, dict[str, nn.Module]] = {"original": dict(self.originals), "prime": dict(self.primes),
-                                                     "floor": self.floors,
-                                                     **{name: dict(m) for name, m in self.merged.items()}}
-        for path, module in variants[which].items():
+        """Put variant ``which`` ("original", "prime", "floor", "merge", "prime+merge") in place."""
+        modules: dict[str, nn.Module] | dict[str, PrimeAttention] | dict[str, MergedAttention] = (
+            self.originals if which == "original" else self.primes if which == "prime"
+            else self.floors if which == "floor" else self.merged[which])
+        for path, module in modules.items():
             replace_module(self.model, path, module)
 
 
