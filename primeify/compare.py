@@ -38,8 +38,14 @@ class Pass:
 @torch.no_grad()
 def run_under(forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], model: nn.Module, images: Tensor,
               policy: str, **kwargs: Any) -> Pass:
-    """``forward(model, images)`` with every wrapped layer under ``policy`` (its previous one restored after)."""
-    layers = prime_layers(model)
+    """``forward(model, images)`` with every wrapped layer under ``policy`` (its previous one restored after).
+
+    Each layer's output is taken where the model calls it: around token merging where the model is merged (the
+    unmerged tokens, comparable with an unmerged pass's), keyed by the original module's path either way.
+    """
+    from .merging import merged_layers  # merging imports the wrapper layers: at call time
+
+    layers: dict[str, nn.Module] = {**(merged_layers(model) or prime_layers(model))}
     captured: dict[str, Tensor] = {}
     hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured.__setitem__(p, out))
              for path, layer in layers.items()]

@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["MergePlan", "MergeStats", "DST_STRIDE", "check_ratio", "partition", "bipartite_match", "plan_merge",
-           "merge", "unmerge", "merge_positions"]
+__all__ = ["MergePlan", "MergeStats", "SharedPlans", "DST_STRIDE", "check_ratio", "partition", "bipartite_match",
+           "plan_merge", "merge", "unmerge", "merge_positions"]
 
 DST_STRIDE = 4  # one extra destination per 4 patches of a later frame: FastVGGT's one per 2x2 cell
 _SCORES_PER_CHUNK = 2**24  # similarities computed at once: bounds the memory of matching on long sequences
@@ -72,6 +72,45 @@ class MergePlan:
 
     slot: Tensor
     kept: Tensor
+
+
+class SharedPlans:
+    """Merge plans that groups of consecutive layers share within one forward (LiteVGGT's cached merging).
+
+    Layer ``index`` leads its group when ``index % every == 0``: it matches and stores its plan; the others reuse
+    their leader's, which skips their matching (token similarity changes little between adjacent layers). Every
+    forward starts at layer 0, which opens a new generation: a follower only takes a plan its leader made in this
+    forward, for tokens of the same shape and device, and otherwise matches for itself.
+
+    Args:
+        every: layers per group; 1 matches in every layer.
+    """
+
+    def __init__(self, every: int) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"layers per shared merge plan must be an int >= 1; got {every!r}")
+        self.every = every
+        self._generation = 0
+        self._plans: dict[int, tuple[int, tuple[object, ...], MergePlan, MergeStats]] = {}  # by leader, with its generation
+
+    def leader(self, index: int) -> int:
+        """The layer whose plan layer ``index`` uses."""
+        return index - index % self.every
+
+    def get(self, index: int, key: tuple[object, ...]) -> tuple[MergePlan, MergeStats] | None:
+        """The plan layer ``index`` may reuse for tokens described by ``key`` (None: match afresh)."""
+        if index == 0:
+            self._generation += 1
+        leader = self.leader(index)
+        stored = self._plans.get(leader) if leader != index else None
+        if stored is None or stored[0] != self._generation or stored[1] != key:
+            return None
+        return stored[2], stored[3]
+
+    def put(self, index: int, key: tuple[object, ...], plan: MergePlan, stats: MergeStats) -> None:
+        """Store the plan a group's leader matched."""
+        if index == self.leader(index):
+            self._plans[index] = (self._generation, key, plan, stats)
 
 
 def partition(frames: int, tokens_per_frame: int, special: int, merge: int, *, protect_first_frame: bool = True,

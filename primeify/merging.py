@@ -14,6 +14,10 @@ frame its special tokens first, then its patches. Per call:
     the layer    = runs on the N - r remaining tokens, in their original order, each with its own position
     unmerging    = every token takes the output of the token it was merged into (its own if kept)
 
+With ``plan_every`` k > 1, groups of k consecutive layers share the plan their first layer matched (`SharedPlans`,
+LiteVGGT's cached merging): matching costs about an eighth of dense attention per layer at `DST_STRIDE` 4, more
+than the exact heads Prime leaves, so sharing is what makes merging pay on top of Prime.
+
 The ratio is never capped: when it asks for more sources than the default destinations leave (FastVGGT caps
 at 0.75 silently), fewer extra destinations are drawn, down to none (sources then merge into the first frame
 and the special tokens). A ratio that cannot be met, one that rounds to no token (a single frame has no
@@ -39,6 +43,7 @@ from .merge_plan import (
     DST_STRIDE,
     MergePlan,
     MergeStats,
+    SharedPlans,
     bipartite_match,
     check_ratio,
     merge,
@@ -54,7 +59,7 @@ from .surgery import MERGE_STATE, WrapState, check_not_merged, prime_layers, rep
 if TYPE_CHECKING:  # the adapters import primeify's modules: imported at call time
     from primeify.adapters import Adapter, SurgeryAdapter
 
-__all__ = ["MergedAttention", "MergePlan", "MergeStats", "MATCH_METRICS", "DST_STRIDE", "check_ratio", "partition",
+__all__ = ["MergedAttention", "MergePlan", "MergeStats", "SharedPlans", "MATCH_METRICS", "DST_STRIDE", "check_ratio", "partition",
            "bipartite_match", "plan_merge", "merge", "unmerge", "merge_tokens", "unmerge_tokens", "merged_layers",
            "check_not_merged", "merging_report", "format_merging_report"]
 
@@ -78,6 +83,8 @@ class MergedAttention(PassThrough):
         protect_first_frame: every token of the first frame (the reference frame) is kept.
         seed: draws which patch of each group of `DST_STRIDE` patches is an extra destination.
         path: the module's path in its model, for messages and reports.
+        shared: plans shared with the model's other merging layers; None: this layer always matches.
+        index: this layer's place among them (0 for the first layer a forward runs).
     """
 
     own_children = _OWN_CHILDREN
@@ -85,7 +92,7 @@ class MergedAttention(PassThrough):
 
     def __init__(self, base: nn.Module, spec: AttentionSpec, ratio: float, special: int, *,
                  tokens_per_frame: int | None = None, match: str = "tokens", protect_first_frame: bool = True,
-                 seed: int = 0, path: str = "") -> None:
+                 seed: int = 0, path: str = "", shared: SharedPlans | None = None, index: int = 0) -> None:
         super().__init__()
         if match not in MATCH_METRICS:
             raise ValueError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")
@@ -94,6 +101,7 @@ class MergedAttention(PassThrough):
         self.base = base
         self.spec, self.special, self.match, self.path = spec, special, match, path
         self.protect_first_frame, self.seed = protect_first_frame, seed
+        self.shared, self.index = shared, index
         self.tokens_per_frame = tokens_per_frame
         self.ratio = ratio
         self.last_stats: MergeStats | None = None  # what the last forward merged
@@ -138,6 +146,10 @@ class MergedAttention(PassThrough):
             MergingError: the tokens per frame are unknown or do not divide N, or the ratio rounds to no token.
         """
         B, N, _ = x.shape
+        key = (B, N, self._ratio, x.device)
+        reused = None if self.shared is None else self.shared.get(self.index, key)
+        if reused is not None:
+            return reused
         frames, tokens_per_frame = self._frames(N)
         later = frames - (1 if self.protect_first_frame else 0)
         eligible = later * (tokens_per_frame - self.special)
@@ -153,7 +165,10 @@ class MergedAttention(PassThrough):
         dst, src = self._partition(frames, tokens_per_frame, count, x.device)
         with torch.no_grad():
             sources, destinations = bipartite_match(self._metric(x, call), src, dst, count)  # (B, count) each
-        return plan_merge(N, sources, destinations), MergeStats(N, count, eligible)
+        plan, stats = plan_merge(N, sources, destinations), MergeStats(N, count, eligible)
+        if self.shared is not None:
+            self.shared.put(self.index, key, plan, stats)
+        return plan, stats
 
     def _frames(self, tokens: int) -> tuple[int, int]:
         """(frames S, tokens per frame P) of a call of ``tokens`` tokens."""
@@ -203,8 +218,9 @@ class MergedAttention(PassThrough):
                                    "the tokens; call the layer without it or unmerge_tokens(model)")
 
     def extra_repr(self) -> str:
+        every = "" if self.shared is None else f", plan_every={self.shared.every}, index={self.index}"
         return (f"ratio={self._ratio}, match={self.match!r}, special={self.special}, "
-                f"tokens_per_frame={self.tokens_per_frame}, protect_first_frame={self.protect_first_frame}")
+                f"tokens_per_frame={self.tokens_per_frame}, protect_first_frame={self.protect_first_frame}{every}")
 
 
 def _original(module: nn.Module) -> nn.Module:
@@ -253,6 +269,7 @@ def merge_tokens(
     targets: Sequence[str] | None = None,
     special: int | None = None,
     tokens_per_frame: int | None = None,
+    plan_every: int = 1,
 ) -> nn.Module:
     """Merge tokens before every global-attention layer of ``model``, in place (see the module's docstring).
 
@@ -270,9 +287,11 @@ def merge_tokens(
         special: special tokens per frame; default: the adapter's ``special_tokens``.
         tokens_per_frame: tokens per frame, fixed; default: read off each forward's images (their last two sizes)
             through the adapter's ``tokens_per_frame``.
+        plan_every: consecutive layers that share one merge plan (`SharedPlans`); 1: every layer matches.
 
     Raises:
-        ValueError: a ratio outside [0, 1), an unknown ``match``, no target, no known special tokens or tokens per frame.
+        ValueError: a ratio outside [0, 1), an unknown ``match``, no target, no known special tokens or tokens per frame,
+            ``plan_every`` below 1.
         MergingError: the model is merged already.
         BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError: as `primeify.wrap`.
         All before anything in ``model`` has changed.
@@ -304,10 +323,14 @@ def merge_tokens(
     if tokens_per_frame is not None and (isinstance(tokens_per_frame, bool) or not isinstance(tokens_per_frame, int)
                                          or tokens_per_frame <= special):
         raise ValueError(f"tokens_per_frame must be an int above the {special} special tokens; got {tokens_per_frame!r}")
+    shared: SharedPlans | None = SharedPlans(plan_every)  # checks plan_every
+    if shared is not None and shared.every == 1:
+        shared = None
     layers = {path: MergedAttention(module, _spec(adapter, model, path, module), ratio, special,
                                     tokens_per_frame=tokens_per_frame, match=match,
-                                    protect_first_frame=protect_first_frame, seed=seed, path=path)
-              for path, module in ((p, model.get_submodule(p)) for p in paths)}
+                                    protect_first_frame=protect_first_frame, seed=seed, path=path, shared=shared,
+                                    index=index)
+              for index, (path, module) in enumerate((p, model.get_submodule(p)) for p in paths)}
 
     # Every check has passed: change the model.
     for path, layer in layers.items():

@@ -138,6 +138,15 @@ def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tm
     assert {p: layer.policy.modes for p, layer in primeify.prime_layers(model).items()} == plan
     assert main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--samples", "1", "--views", "3", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["routing"]["policy"] == "static"
+    # the table: static against routed Prime, and token merging alone and before routing
+    assert main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--samples", "1", "--views", "3",
+                 "--merge", "0.5", "--merge-every", "2", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert table["rows"] == ["teacher", "prime", "random", "router+mean", "static", "merge", "prime+merge"]
+    assert table["merge"] == {"ratio": 0.5, "plan_every": 2} and table["views"]["3"]["merge"]["mix"]["exact"] == 1.0
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--policy", "static", "--merge", "0.5"])
+    assert exit_info.value.code == 2 and "drop --policy" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:  # a plan is needed to run one
         main(["eval", "--backbone", "pi3", "--artifact", str(artifact), "--policy", "static", "--samples", "1"])
     assert exit_info.value.code == 2 and "calibrate --artifact" in capsys.readouterr().err

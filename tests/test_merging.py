@@ -13,7 +13,7 @@ from primeify import BackboneMismatchError, MergedAttention, MergingError, Prime
 from primeify.adapters import get_adapter
 from primeify.compare import relative_error
 from primeify.data.synthetic import SyntheticScenes
-from primeify.merging import DST_STRIDE, MergePlan, bipartite_match, merge, partition, plan_merge, unmerge
+from primeify.merging import DST_STRIDE, MergePlan, SharedPlans, bipartite_match, merge, partition, plan_merge, unmerge
 from primeify.spec import AttentionSpec
 from primeify.teachers import pretrained
 from primeify.twins import pi3, vggt
@@ -313,3 +313,45 @@ def test_merging_half_the_eligible_tokens_keeps_the_trained_teachers_depth_and_c
     # measured: depth 0.060 relative error, relative camera rotations 0.66 degrees (424 tokens -> 256)
     assert relative_error(merged["depth"], ref["depth"]) < 0.12
     assert relative_rotation_error(merged["extrinsics"], ref["extrinsics"]) < 1.3
+
+
+def kept_positions(backbone, plan_every, frames=3, seed=1):
+    """The positions each global layer of a merged tiny twin sees, for one forward."""
+    model = TWINS[backbone](seed=0)
+    originals = attention_modules(model, backbone)
+    primeify.merge_tokens(model, 0.5, plan_every=plan_every)
+    seen, _ = capture_inputs(originals)
+    run(backbone, model, images(frames=frames, seed=seed))
+    pos_name = "pos" if backbone == "vggt" else "xpos"
+    return model, [seen[p][1][pos_name] for p in originals]
+
+
+@pytest.mark.parametrize("backbone", TWINS)
+def test_layers_sharing_a_plan_see_their_leaders_merged_sequence_and_match_once(backbone, monkeypatch):
+    import primeify.merging as merging
+
+    _, alone = kept_positions(backbone, 1, frames=4, seed=3)
+    assert not torch.equal(alone[0], alone[1])  # each layer matching for itself keeps other tokens here
+    calls = []
+    monkeypatch.setattr(merging, "bipartite_match", lambda *a, **k: calls.append(1) or bipartite_match(*a, **k))
+    model, shared = kept_positions(backbone, 2, frames=4, seed=3)
+    assert len(calls) == 1  # two global layers, one plan
+    assert_close(shared[0], alone[0], rtol=0, atol=0)  # the leader matches as before
+    assert_close(shared[1], shared[0], rtol=0, atol=0)  # its follower reuses that very plan
+    assert all(row["effective_ratio"] == 0.5 for row in primeify.merging_report(model))
+    assert "plan_every=2" in repr(model)
+
+
+def test_a_shared_plan_never_outlives_its_forward_or_its_shape():
+    plans = SharedPlans(2)
+    plan, stats = MergePlan(torch.zeros(1, 4, dtype=torch.long), torch.zeros(1, 3, dtype=torch.long)), None
+    assert plans.get(0, ("a",)) is None  # a leader always matches: forward 1 begins
+    plans.put(0, ("a",), plan, stats)
+    assert plans.get(1, ("a",)) == (plan, stats)
+    assert plans.get(1, ("b",)) is None  # other tokens (batch, length, ratio or device): match afresh
+    assert plans.get(0, ("a",)) is None  # forward 2 begins: the leader matches again ...
+    assert plans.get(1, ("a",)) is None  # ... and until it has, its follower does not take forward 1's plan
+    assert plans.get(3, ("a",)) is None and plans.leader(3) == 2
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="an int >= 1"):
+            primeify.merge_tokens(TWINS["vggt"](seed=0), 0.5, plan_every=bad)

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from ..attention import PrimeAttention
 from ..compare import heads_per_mode
-from ..merging import MergedAttention
+from ..merging import MergedAttention, SharedPlans
 from ..policy import MODE_NAMES
 from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
@@ -88,20 +88,23 @@ class ModelBenchRow:
 
 class Swapper:
     """Switch a wrapped model between its original attention modules, PrimeAttention, the floors and, with
-    ``merge`` (ratio, special tokens per frame, tokens per frame), token merging around either."""
+    ``merge`` (ratio, special tokens per frame, tokens per frame, layers per shared plan), token merging around
+    either."""
 
-    def __init__(self, model: nn.Module, merge: tuple[float, int, int] | None = None) -> None:
+    def __init__(self, model: nn.Module, merge: tuple[float, int, int, int] | None = None) -> None:
         self.model = model
         self.primes = prime_layers(model)
         self.originals = {path: layer.base for path, layer in self.primes.items()}
         self.floors: dict[str, nn.Module] = {}
         self.merged: dict[str, dict[str, MergedAttention]] = {}
         if merge is not None:
-            merge_ratio, special, tokens = merge
+            merge_ratio, special, tokens, every = merge
             for name, inner in (("merge", self.originals), ("prime+merge", self.primes)):
+                shared = SharedPlans(every) if every > 1 else None
                 self.merged[name] = {path: MergedAttention(module, self.primes[path].spec, merge_ratio, special,
-                                                           tokens_per_frame=tokens, path=path)
-                                     for path, module in inner.items()}
+                                                           tokens_per_frame=tokens, path=path, shared=shared,
+                                                           index=index)
+                                     for index, (path, module) in enumerate(inner.items())}
 
     def set_floors(self) -> None:
         """Floors at the exact-head counts of the Prime layers' last forward."""
@@ -141,6 +144,7 @@ def bench_model(
     measure_memory: bool = True,
     calibrate: bool = False,
     merge: float | None = None,
+    merge_every: int = 1,
     special_tokens: int = 0,
     memory_probe: MemoryProbe | None = None,
     log: Callable[[ModelBenchRow], None] | None = None,
@@ -151,12 +155,13 @@ def bench_model(
     ``calibrate``, a row where routing is slower than the original is timed again with its layers
     running exact attention (the ``min_tokens`` gate), so that Prime is never slower; `calibrated_min_tokens`
     then gives the gate these rows imply. With ``merge`` (a ratio; ``special_tokens`` per frame are never merged),
-    token merging (`primeify.merging`) around the original layers and before Prime's routing are timed too.
+    token merging (`primeify.merging`) around the original layers and before Prime's routing are timed too,
+    ``merge_every`` consecutive layers sharing one plan.
     Peak memory comes from ``memory_probe`` where given (on the CPU:
     a fresh process per measurement, `primeify.bench.peak`), else from this process (exact on a GPU).
     """
     device_t = torch.device(device)
-    swap = Swapper(model, None if merge is None else (merge, special_tokens, tokens_per_frame))
+    swap = Swapper(model, None if merge is None else (merge, special_tokens, tokens_per_frame, merge_every))
     min_tokens = min(layer.min_tokens for layer in swap.primes.values())
     autocast = (torch.autocast(device_t.type, dtype=dtype) if dtype != torch.float32 else contextlib.nullcontext())
     rows = []

@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import UsageError, floats, ints, min_tokens_arg, model_arguments
+from .common import UsageError, floats, ints, min_tokens_arg, model_arguments, positive_int
 
 __all__ = ["add_parser", "run", "run_layer"]
 
@@ -78,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
                            tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
                            warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
                            measure_flops=not args.no_flops, measure_memory=not args.no_memory, memory_probe=probe,
-                           calibrate=calibrate, merge=args.merge, special_tokens=bench.adapter.special_tokens,
+                           calibrate=calibrate, merge=args.merge, merge_every=args.merge_every,
+                           special_tokens=bench.adapter.special_tokens,
                            log=None if args.json else (lambda row: print(
                                format_model_bench([row], header=False, merging=args.merge is not None), flush=True)))
         gate = calibrated_min_tokens(runs) if calibrate else int(args.min_tokens)
@@ -96,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("\nlimit: the speedup with every Prime layer at its floor (q/k/v, the exact heads, the projection) at the "
               "mix Prime used; of limit: Prime's share of it" + (f"; merge / both: speedups of token merging at ratio "
-              f"{args.merge} alone / before Prime (effective ratio {rows[-1].merge_ratio})" if args.merge is not None
+              f"{args.merge} alone / before Prime (effective ratio {rows[-1].merge_ratio}, one plan per "
+              f"{args.merge_every} layer{'s' if args.merge_every > 1 else ''})" if args.merge is not None
               and rows else "") + ("; memory: peak above the weights, one fresh "
                                                                   "process per figure" if cpu and not args.no_memory else ""))
     if args.plot:
@@ -176,6 +178,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--merge", type=float, metavar="RATIO",
                        help="also time token merging (FastVGGT-style, this share of the eligible tokens merged) around "
                        "the original layers and before Prime's routing; the effective ratio is printed")
+    bench.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
+                       help="with --merge: K consecutive global layers share one merge plan (LiteVGGT's cached merging; "
+                       "matching costs about an eighth of dense attention per layer); default 1, every layer matches")
     bench.add_argument("--lean", action="store_true",
                        help="keep only the intermediate layers the heads read, in both models (VGGT: 5 of 24); "
                        "backbones that keep nothing else run as usual")

@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..data import SizedDataset
 
-__all__ = ["UsageError", "floats", "ints", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
+__all__ = ["UsageError", "floats", "ints", "positive_int", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
            "with_matching_truth", "model_arguments", "run_arguments"]
 
 
@@ -38,6 +38,13 @@ def ints(text: str) -> list[int]:
     if any(v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
     return values
+
+
+def positive_int(text: str) -> int:
+    (value,) = ints(text) if "," not in text else (0,)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected one positive integer, got {text!r}")
+    return value
 
 
 def min_tokens_arg(text: str) -> str:

@@ -6,7 +6,16 @@ import argparse
 import json
 from typing import TYPE_CHECKING, Any
 
-from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for, with_matching_truth
+from .common import (
+    UsageError,
+    adapter_for,
+    ints,
+    model_arguments,
+    positive_int,
+    samples_for_args,
+    teacher_for,
+    with_matching_truth,
+)
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
@@ -49,17 +58,18 @@ def run(args: argparse.Namespace) -> int:
     if policy == "static" and not static:
         raise UsageError(f"--policy static: {args.artifact} has no static plan (write one with "
                          f"`primeify calibrate --artifact {args.artifact} --static`)")
-    if len(views) > 1:
-        if policy != "routed":
-            raise UsageError("the table over several --views compares routed Prime with its baselines: drop --policy "
-                             "static, or give one view count")  # the compact table, with the baselines, per view count
+    if len(views) > 1 or args.merge is not None:
+        if args.policy is not None:
+            raise UsageError("the table (several --views, or --merge) has a row per policy (routed, and static where the "
+                             "artifact has a plan): drop --policy, or give one view count without --merge")
         from ..evaluate.table import fidelity_table, format_fidelity_table
 
         def samples_for(count: int) -> list[dict]:
             args.views = count
             return [with_matching_truth(sample) for sample in samples_for_args(args, adapter, teacher)]
 
-        table = fidelity_table(adapter, model, views, samples_for, device=args.device)
+        table = fidelity_table(adapter, model, views, samples_for, device=args.device, merge=args.merge,
+                               merge_every=args.merge_every)
         table.update(backbone=args.backbone, artifact=str(args.artifact), teacher=teacher["description"])
         print(json.dumps(table, indent=2) if args.json else f"teacher: {teacher['description']}; {args.samples} samples "
               f"per view count\n" + format_fidelity_table(table))
@@ -99,6 +109,11 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     evaluate.add_argument("--policy", choices=["routed", "static"],
                           help="how Prime runs: routed by its thresholds, or the artifact's static plan (default: the "
                           "plan where the artifact has one)")
+    evaluate.add_argument("--merge", type=float, metavar="RATIO",
+                          help="add rows for token merging (FastVGGT-style, this share of the eligible tokens) alone "
+                          "and before Prime's routing (gives the table, as several --views do)")
+    evaluate.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
+                          help="with --merge: K consecutive global layers share one merge plan (default 1)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--plot", help="write the routing-per-layer figure to this PNG (needs matplotlib)")

@@ -6,7 +6,10 @@ Rows per view count, on the same samples:
 - ``prime``: the ``routed`` policy with the artifact's thresholds;
 - ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``);
 - ``router+mean``: Prime's routers and thresholds, but every surrogate head mean-pooled instead
-  (binary routing): the same exact heads, no surrogate.
+  (binary routing): the same exact heads, no surrogate;
+- ``static`` where every layer has a static plan (`primeify.static`): the plan instead of the router;
+- with ``merge`` (a ratio): ``merge``, token merging (`primeify.merging`) around the original attention,
+  and ``prime+merge``, merging before Prime's routing.
 
 Columns: the routing mix; against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
 Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
@@ -23,7 +26,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import heads_per_mode, run_under
+from ..compare import Pass, heads_per_mode, run_under
+from ..merging import merge_tokens, unmerge_tokens
 from ..policy import BINARY, MODE_NAMES
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
@@ -33,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ROWS", "fidelity_table", "format_fidelity_table"]
 
-ROWS = ("teacher", "prime", "random", "router+mean")
+ROWS = ("teacher", "prime", "random", "router+mean", "static", "merge", "prime+merge")  # in this order, where present
 
 
 def _scores(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
@@ -51,28 +55,48 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: sum(r[k] for r in rows) / len(rows) for k in rows[0]} if rows else {}
 
 
+def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, merge: float | None,
+            merge_every: int) -> dict[str, Pass]:
+    """Every row's forward of one sample."""
+    runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
+            "prime": run_under(adapter.forward, model, images, "routed")}
+    heads = heads_per_mode(runs["prime"].modes)
+    total = sum(heads.values())
+    fractions = tuple(heads[m] / total for m in MODE_NAMES)
+    runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random")
+    runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
+    if static:
+        runs["static"] = run_under(adapter.forward, model, images, "static")
+    if merge is not None:
+        merge_tokens(model, merge, adapter.name, plan_every=merge_every)
+        try:  # under "exact" the merged layers call the original attention: merging alone
+            runs["merge"] = run_under(adapter.forward, model, images, "exact")
+            runs["prime+merge"] = run_under(adapter.forward, model, images, "routed")
+        finally:
+            unmerge_tokens(model)
+    return runs
+
+
 @torch.no_grad()
 def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
-                   point_stride: int = 4, device: str = "cpu") -> dict[str, Any]:
+                   point_stride: int = 4, device: str = "cpu", merge: float | None = None,
+                   merge_every: int = 1) -> dict[str, Any]:
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
-    (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known)."""
+    (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known).
+    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan."""
     layers = prime_layers(model)
+    static = all(layer.static_plan is not None for layer in layers.values())
+    names = [n for n in ROWS if (n != "static" or static) and (n not in ("merge", "prime+merge") or merge is not None)]
     table: dict[str, Any] = {}
     for count in views:
         samples = samples_for(count)
         rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
-                                            for name in ROWS}
-        mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in ROWS}
+                                            for name in names}
+        mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in names}
         for sample in samples:
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
-            runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
-                    "prime": run_under(adapter.forward, model, images, "routed")}
-            heads = heads_per_mode(runs["prime"].modes)
-            total = sum(heads.values())
-            fractions = tuple(heads[m] / total for m in MODE_NAMES)
-            runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random")
-            runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
+            runs = _passes(adapter, model, images, static, merge, merge_every)
             geometry = {name: _first(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
@@ -93,9 +117,10 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
                                     "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
                                     if rows[name]["cosine"] else 1.0,
                                     "layer_cosines": _mean(rows[name]["per_layer"])}
-                             for name in ROWS}
+                             for name in names}
         table[str(count)]["samples"] = len(samples)
-    return {"views": table, "point_stride": point_stride}
+    return {"views": table, "point_stride": point_stride, "rows": names,
+            **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
 
 
 def _first(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -113,7 +138,7 @@ def format_fidelity_table(table: dict[str, Any]) -> str:
             f"{'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
     lines = [f"{'':>40}| {'against ground truth':^23} | {'against the teacher':^31}", head]
     for count, rows in table["views"].items():
-        for name in ROWS:
+        for name in table.get("rows", ROWS[:4]):
             r = rows[name]
             m, gt, te = r["mix"], r["vs_ground_truth"], r["vs_teacher"]
 
@@ -123,4 +148,8 @@ def format_fidelity_table(table: dict[str, Any]) -> str:
             lines.append(f"{count:>5} {name:<12} {100 * m['mean']:>4.0f}% {100 * m['surrogate']:>4.0f}% "
                          f"{100 * m['exact']:>4.1f}% | {cell(gt, 'abs_rel')} {cell(gt, 'auc@30')} {cell(gt, 'cd')} | "
                          f"{cell(te, 'abs_rel')} {cell(te, 'auc@30')} {cell(te, 'cd')} {r['layer_cosine']:>7.4f}")
+    if "merge" in table:
+        every = table["merge"]["plan_every"]
+        lines.append(f"merge: token merging at ratio {table['merge']['ratio']} (one plan per {every} "
+                     f"layer{'s' if every > 1 else ''}) around the original attention; prime+merge: before Prime's routing")
     return "\n".join(lines)

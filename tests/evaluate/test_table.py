@@ -7,6 +7,7 @@ import primeify
 from primeify.adapters import get_adapter
 from primeify.data.synthetic import SyntheticScenes
 from primeify.evaluate.table import ROWS, fidelity_table, format_fidelity_table
+from primeify.static import apply_plan
 
 
 def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
@@ -16,7 +17,7 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
         randomize_(layer.router, seed)
     table = fidelity_table(adapter, model, [3], lambda views: [SyntheticScenes(2, views, 28, 28, seed=9)[i] for i in range(2)])
     rows = table["views"]["3"]
-    assert set(ROWS) <= set(rows) and rows["samples"] == 2
+    assert set(ROWS[:4]) <= set(rows) and rows["samples"] == 2 and "merge" not in rows
     assert rows["teacher"]["mix"]["exact"] == 1.0 and rows["teacher"]["layer_cosine"] == 1.0
     assert rows["router+mean"]["mix"]["surrogate"] == 0.0
     assert rows["router+mean"]["mix"]["exact"] == pytest.approx(rows["prime"]["mix"]["exact"])
@@ -26,3 +27,29 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
     assert list(per_layer) == adapter.targets(model) and sum(per_layer.values()) / 2 == pytest.approx(
         rows["prime"]["layer_cosine"])
     assert "router+mean" in format_fidelity_table(table)
+
+
+def test_merging_rows_at_ratio_zero_are_the_teacher_and_prime_and_the_static_row_follows_its_plan():
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), config={"tau_low": 0.05, "tau_high": 0.12})
+    for seed, layer in enumerate(primeify.prime_layers(model).values()):
+        randomize_(layer.router, seed)
+    data = SyntheticScenes(2, 3, 28, 28, seed=9)
+
+    def table(merge, views=3):
+        return fidelity_table(adapter, model, [views], lambda v: [data[i] for i in range(2)], merge=merge)
+
+    rows = table(0.0)["views"]["3"]
+    assert "static" not in rows
+    assert rows["merge"]["vs_teacher"]["abs_rel"] == 0.0 and rows["merge"]["layer_cosine"] == pytest.approx(1.0)
+    for key in ("mix", "vs_ground_truth", "vs_teacher", "layer_cosine"):
+        assert rows["prime+merge"][key] == pytest.approx(rows["prime"][key])
+    merged = table(0.5)
+    rows = merged["views"]["3"]
+    assert rows["merge"]["mix"]["exact"] == 1.0 and rows["merge"]["layer_cosine"] < 1.0
+    assert rows["prime+merge"]["layer_cosine"] < 1.0 and "prime+merge" in format_fidelity_table(merged)
+    assert not primeify.merged_layers(model)  # the table leaves the model unmerged
+    apply_plan(model, {path: (2,) * layer.num_heads for path, layer in primeify.prime_layers(model).items()})
+    rows = table(None)["views"]["3"]
+    assert "merge" not in rows and rows["static"]["mix"]["exact"] == 1.0
+    assert rows["static"]["vs_teacher"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)  # every head exact: the teacher
