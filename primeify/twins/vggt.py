@@ -372,8 +372,19 @@ class DPTHead(nn.Module):
         self.projects = nn.ModuleList(nn.Linear(dim_in, features) for _ in self.intermediate_layer_idx)
         self.decoder = nn.Linear(features, output_dim * patch_size * patch_size)
 
-    def forward(self, aggregated_tokens_list: list[Tensor], images: Tensor,
-                patch_start_idx: int) -> tuple[Tensor, Tensor]:
+    def forward(self, aggregated_tokens_list: list[Tensor], images: Tensor, patch_start_idx: int,
+                frames_chunk_size: int | None = 8) -> tuple[Tensor, Tensor]:
+        """As upstream: ``frames_chunk_size`` frames at a time (None or 0: all at once) bound the decoder's memory."""
+        S = images.shape[1]
+        if not frames_chunk_size or S <= frames_chunk_size:
+            return self._forward(aggregated_tokens_list, images, patch_start_idx)
+        chunks = [self._forward([t if t is None else t[:, i:i + frames_chunk_size] for t in aggregated_tokens_list],
+                                images[:, i:i + frames_chunk_size], patch_start_idx)
+                  for i in range(0, S, frames_chunk_size)]
+        return torch.cat([c[0] for c in chunks], dim=1), torch.cat([c[1] for c in chunks], dim=1)
+
+    def _forward(self, aggregated_tokens_list: list[Tensor], images: Tensor,
+                 patch_start_idx: int) -> tuple[Tensor, Tensor]:
         B, S, _, H, W = images.shape
         feat = sum(proj(self.norm(aggregated_tokens_list[i][:, :, patch_start_idx:]))
                    for proj, i in zip(self.projects, self.intermediate_layer_idx))

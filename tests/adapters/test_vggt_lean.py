@@ -71,3 +71,16 @@ def test_camera_and_depth_only_rebuilds_points_from_depth_and_cameras():
     ext = lean["extrinsics"][0, 0]
     cam0 = lean["points"][0, 0] @ ext[:, :3].T + ext[:, 3]
     assert_close(cam0[..., 2], lean["depth"][0, 0], rtol=1e-4, atol=1e-4)
+
+
+def test_the_twins_dense_heads_over_frame_chunks_equal_all_frames_at_once():
+    model = tiny(seed=0)
+    images = _images(frames=5)
+    with torch.no_grad():
+        tokens, start = model.aggregator(images)
+        for head in (model.depth_head, model.point_head):
+            whole = head(tokens, images, start, frames_chunk_size=None)
+            chunked = head(tokens, images, start, frames_chunk_size=2)  # chunks of 2, 2 and 1 frames
+            for a, b in zip(chunked, whole):
+                assert a.shape == b.shape
+                assert_close(a, b)  # the same arithmetic, batched differently: float32 rounding
