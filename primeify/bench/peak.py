@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["measure_peak", "peak_in_subprocess"]
+__all__ = ["measure_peak", "peak_in_subprocess", "memory_curve", "format_memory_curve"]
 
 
 def _status(field: str) -> int:
@@ -64,6 +64,45 @@ def peak_in_subprocess(model: dict[str, Any], frames: int, which: str, dtype: st
     if result.returncode != 0:
         return None
     return int(json.loads(result.stdout.strip().splitlines()[-1])["peak_bytes"])
+
+
+def memory_curve(model: dict[str, Any], frames: list[int], dtype: str = "float32", lean: bool = False,
+                 threads: int | None = None, log: Any = None) -> list[dict[str, Any]]:
+    """Peak memory above the weights of the original and of Prime at each frame count, a fresh process per figure.
+
+    A variant whose process fails (killed for memory, most often) gets None there and is not run at larger
+    frame counts: the curve goes as far as the machine allows, for each variant on its own.
+
+    Returns:
+        One row per frame count: ``frames``, ``original_bytes`` and ``prime_bytes`` (None: failed or skipped).
+    """
+    rows: list[dict[str, Any]] = []
+    alive = {"original": True, "prime": True}
+    for count in sorted(frames):
+        row: dict[str, Any] = {"frames": count}
+        for which in ("original", "prime"):
+            peak = peak_in_subprocess(model, count, which, dtype, lean, threads=threads) if alive[which] else None
+            alive[which] = alive[which] and peak is not None
+            row[f"{which}_bytes"] = peak
+        rows.append(row)
+        if log is not None:
+            log(row)
+        if not any(alive.values()):
+            break
+    return rows
+
+
+def format_memory_curve(rows: list[dict[str, Any]], header: bool = True) -> str:
+    """frames | original | Prime | original / Prime, in GiB (``-``: failed, most often out of memory)."""
+    def gib(value: int | None) -> str:
+        return f"{value / 2**30:>9.2f}" if value is not None else f"{'-':>9}"
+
+    lines = [f"{'frames':>6} {'original':>9} {'Prime':>9} {'ratio':>6}  (GiB above the weights)"] if header else []
+    for r in rows:
+        o, p = r["original_bytes"], r["prime_bytes"]
+        ratio = f"{o / p:>5.2f}x" if o and p else f"{'-':>6}"
+        lines.append(f"{r['frames']:>6} {gib(o)} {gib(p)} {ratio}")
+    return "\n".join(lines)
 
 
 def main(argv: list[str]) -> int:

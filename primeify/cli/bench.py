@@ -55,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--size builds random weights, so trained routers cannot apply: force the mix with "
                          "--fractions m,s,e (e.g. 0.5,0.42,0.08, the paper's)")
     settings = _settings(args)
+    if args.memory_only:
+        return _memory_only(args, settings)
     try:
         bench = prepare_bench(**settings)
     except BenchSetupError as exc:  # other errors (a checkpoint that cannot be read, ...) are reported as such
@@ -105,6 +107,30 @@ def run(args: argparse.Namespace) -> int:
         from ..plots import plot_latency
 
         plot_latency(rows, args.plot, args.backbone)
+    return 0
+
+
+def _memory_only(args: argparse.Namespace, settings: dict[str, Any]) -> int:
+    """`bench --memory-only`: peak memory against frames, original and Prime, as far as the machine allows."""
+    import torch
+
+    from ..bench.dtype import resolve_dtype
+    from ..bench.peak import format_memory_curve, memory_curve
+
+    if torch.device(args.device).type != "cpu":
+        raise UsageError("--memory-only measures the CPU's resident memory; on a GPU every bench row has peak memory")
+    dtype, why = resolve_dtype(args.dtype[0], args.device)
+    dtype_name = str(dtype).removeprefix("torch.")
+    settings = {**settings, "min_tokens": settings["min_tokens"] or 0}  # route at every length unless gated
+    if not args.json:
+        print(f"{args.backbone}, {dtype_name} ({why}), {torch.get_num_threads()} threads"
+              f"{', lean' if args.lean else ''}: peak memory of one forward above the weights, a fresh process per "
+              f"figure; '-': the process failed (out of memory) or a smaller count already did")
+        print(format_memory_curve([]), flush=True)
+    rows = memory_curve(settings, args.frames, dtype_name, args.lean, threads=torch.get_num_threads(),
+                        log=None if args.json else lambda row: print(format_memory_curve([row], header=False), flush=True))
+    if args.json:
+        print(json.dumps({"backbone": args.backbone, "dtype": dtype_name, "lean": args.lean, "rows": rows}, indent=2))
     return 0
 
 
@@ -184,6 +210,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--lean", action="store_true",
                        help="keep only the intermediate layers the heads read, in both models (VGGT: 5 of 24); "
                        "backbones that keep nothing else run as usual")
+    bench.add_argument("--memory-only", action="store_true",
+                       help="only peak memory against --frames, original and Prime, one fresh process per figure, as "
+                       "far as the machine allows (CPU; the first --dtype)")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--plot", help="write a latency plot to this PNG (needs matplotlib)")
     bench.set_defaults(func=run)

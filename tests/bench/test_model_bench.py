@@ -174,3 +174,31 @@ def test_merging_rows_time_merging_alone_and_before_prime_at_the_asked_ratio():
     assert 27 - 4 in seen  # the original layer saw the merged sequence in the merging-alone pass
     assert isinstance(model.aggregator.global_blocks[0].attn, primeify.PrimeAttention)
     assert "merge" in format_model_bench([row]).splitlines()[0]
+
+
+def test_the_memory_curve_goes_on_for_each_variant_until_its_process_fails(monkeypatch, capsys):
+    import json
+
+    import primeify.bench.peak as peak
+    from primeify.cli import main
+
+    calls = []
+
+    def fake(model, frames, which, dtype, lean, threads=None):  # the original "runs out of memory" above 4 frames
+        calls.append((frames, which))
+        return None if which == "original" and frames > 4 else 1000 * frames
+
+    monkeypatch.setattr(peak, "peak_in_subprocess", fake)
+    rows = peak.memory_curve({}, [8, 2, 4, 16], "float32")
+    assert [r["frames"] for r in rows] == [2, 4, 8, 16]
+    assert [r["original_bytes"] for r in rows] == [2000, 4000, None, None]
+    assert [r["prime_bytes"] for r in rows] == [2000, 4000, 8000, 16000]
+    assert (16, "original") not in calls  # not run again once failed
+    assert "-" in peak.format_memory_curve(rows).splitlines()[-1]
+    monkeypatch.undo()
+    argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "2,8", "--memory-only",
+            "--dtype", "float32", "--json"]
+    assert main(argv) == 0  # real fresh processes
+    report = json.loads(capsys.readouterr().out)
+    assert [r["frames"] for r in report["rows"]] == [2, 8]
+    assert all(r["original_bytes"] > 0 and r["prime_bytes"] > 0 for r in report["rows"])
