@@ -241,8 +241,13 @@ class PrimeAttention(PassThrough):
         B, H, N, d = v.shape
         if len(plan.modes) != H:
             raise ValueError(f"{self.path or 'PrimeAttention'}: the static plan has {len(plan.modes)} heads, the layer {H}")
-        y = v.new_empty(B, N, H, d)
         exact, surrogate, mean = plan.heads(EXACT), plan.heads(SURROGATE), plan.heads(MEAN)
+        if not torch.compiler.is_compiling() and self.surrogate.can_write_pairs(v):  # eager inference: the routed path
+            r = v.new_zeros(B, H, N, dtype=torch.promote_types(v.dtype, torch.float32))  # read at surrogate heads only
+            if surrogate:
+                r[:, surrogate] = self.router(q[:, surrogate], k[:, surrogate], heads=surrogate)[0]
+            return self._routed(q, k, v, r, plan.assign(B, v.device))  # per-head copies, chunked surrogate
+        y = v.new_empty(B, N, H, d)  # one graph (torch.compile) or autograd: whole-tensor gathers and scatters
         if exact:
             y[:, :, exact] = self._attention(q[:, exact], k[:, exact], v[:, exact]).transpose(1, 2)  # (B, N, E, d)
         if surrogate:

@@ -122,3 +122,23 @@ def test_a_static_plan_still_refuses_non_finite_inputs():
     x[0, 3, 5] = float("nan")
     with pytest.raises(NonFiniteInputError, match="1 NaN"):
         layer(x)
+
+
+def test_a_static_layer_at_inference_takes_the_routed_layers_copies_with_the_same_output():
+    from primeify.attention import PrimeAttention
+    from primeify.reference import ReferenceAttention
+    from primeify.spec import AttentionSpec
+
+    torch.manual_seed(0)
+    layer = PrimeAttention(ReferenceAttention(64, 4, qk_norm=True, rope=True), AttentionSpec()).eval()
+    layer.policy = StaticPolicy((SURROGATE, MEAN, EXACT, SURROGATE))
+    x = torch.randn(2, 96, 64)
+    pos = torch.randint(0, 10, (2, 96, 2))
+    routed = []
+    original = layer._routed
+    layer._routed = lambda *a: routed.append(1) or original(*a)
+    with torch.inference_mode():
+        fast = layer(x, pos=pos)  # per-head copies and the chunked surrogate
+    graph = layer(x, pos=pos).detach()  # under autograd: the whole-tensor form torch.compile traces
+    assert routed == [1]
+    torch.testing.assert_close(fast, graph)
