@@ -134,7 +134,8 @@ def _look_at(eye: Tensor, target: Tensor, roll: Tensor) -> Tensor:
 
 def sample_cameras(g: torch.Generator, views: int, height: int, width: int,
                    fov: tuple[float, float] = (50.0, 75.0),
-                   sweep: tuple[float, float] = (20.0, 90.0)) -> tuple[Tensor, Tensor]:
+                   sweep: tuple[float, float] = (20.0, 90.0),
+                   pan: tuple[float, float] = (20.0, 60.0)) -> tuple[Tensor, Tensor]:
     """Intrinsics (S, 3, 3) and world-to-camera extrinsics (S, 3, 4) along a jittered orbit.
 
     Args:
@@ -142,6 +143,10 @@ def sample_cameras(g: torch.Generator, views: int, height: int, width: int,
         height, width: image size in pixels.
         fov: range of the horizontal field of view in degrees (one per sample).
         sweep: range of the arc the cameras cover about the room's centre, in degrees.
+        pan: range of how far the aim turns over the sequence, in degrees (either way, about the vertical,
+            from a start within that turn of the centre): the cameras also look past the objects, so that a
+            rotation moves the image and not only the parallax between objects (teachers trained on aims fixed
+            at the centre never learned relative poses). (0, 0): always at the centre.
     """
     hfov = math.radians(float(_uniform(g, *fov)))
     focal = 0.5 * width / math.tan(hfov / 2)
@@ -155,6 +160,12 @@ def sample_cameras(g: torch.Generator, views: int, height: int, width: int,
     eye = torch.stack([radius * angle.cos(), y, radius * angle.sin()], dim=-1)  # (S, 3)
     target = (torch.tensor([0.0, 0.4, 0.0]) + 0.15 * torch.randn(1, 3, generator=g)
               + 0.05 * torch.randn(views, 3, generator=g))  # (S, 3): a shared aim, a little shake per view
+    if pan[1] > 0:  # turn each view's aim about the vertical through its eye
+        total = math.radians(float(_uniform(g, *pan))) * (1 if float(torch.rand((), generator=g)) < 0.5 else -1)
+        yaw = total * (_uniform(g, -0.5, 0.5) + t / max(views - 1, 1) - 0.5)  # (S,)
+        ahead = target - eye  # (S, 3)
+        c, s_ = yaw.cos(), yaw.sin()
+        target = eye + torch.stack([c * ahead[:, 0] + s_ * ahead[:, 2], ahead[:, 1], c * ahead[:, 2] - s_ * ahead[:, 0]], -1)
     rotation = _look_at(eye, target, roll=0.05 * torch.randn(views, generator=g))
     translation = -(rotation @ eye[:, :, None])  # (S, 3, 1): t = -R c
     return intrinsics.expand(views, 3, 3).clone(), torch.cat([rotation, translation], dim=-1)
@@ -295,7 +306,7 @@ class SyntheticScenes(Dataset):
         views: frames per sample S.
         height, width: image size H, W.
         seed: base seed (>= 0); item i renders from a generator seeded with (seed, i).
-        fov, sweep: ranges in degrees, see ``sample_cameras``.
+        fov, sweep, pan: ranges in degrees, see ``sample_cameras``.
         spheres, boxes: inclusive ranges of the object counts, see ``sample_scene``.
 
     Items are dicts: ``images``, ``depth``, ``world_points``, ``valid`` (see ``render``),
@@ -304,12 +315,13 @@ class SyntheticScenes(Dataset):
 
     def __init__(self, num_scenes: int, views: int, height: int, width: int, seed: int = 0, *,
                  fov: tuple[float, float] = (50.0, 75.0), sweep: tuple[float, float] = (20.0, 90.0),
-                 spheres: tuple[int, int] = (1, 3), boxes: tuple[int, int] = (1, 3)) -> None:
+                 pan: tuple[float, float] = (20.0, 60.0), spheres: tuple[int, int] = (1, 3),
+                 boxes: tuple[int, int] = (1, 3)) -> None:
         if num_scenes < 1 or views < 1 or height < 1 or width < 1:
             raise ValueError(f"num_scenes, views, height and width must be >= 1, "
                              f"got {num_scenes}, {views}, {height}, {width}")
         self.num_scenes, self.views, self.height, self.width, self.seed = num_scenes, views, height, width, seed
-        self.fov, self.sweep, self.spheres, self.boxes = fov, sweep, spheres, boxes
+        self.fov, self.sweep, self.pan, self.spheres, self.boxes = fov, sweep, pan, spheres, boxes
 
     def __len__(self) -> int:
         return self.num_scenes
@@ -322,7 +334,8 @@ class SyntheticScenes(Dataset):
         state = int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
         g = torch.Generator().manual_seed(state)
         scene = sample_scene(g, self.spheres, self.boxes)
-        intrinsics, extrinsics = sample_cameras(g, self.views, self.height, self.width, self.fov, self.sweep)
+        intrinsics, extrinsics = sample_cameras(g, self.views, self.height, self.width, self.fov, self.sweep,
+                                                self.pan)
         out: dict[str, Any] = dict(render(scene, intrinsics, extrinsics, self.height, self.width))
         out.update(intrinsics=intrinsics, extrinsics=extrinsics, scene_id=f"synthetic/{self.seed}/{index}")
         return out

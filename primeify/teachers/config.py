@@ -18,7 +18,8 @@ from torch import nn
 
 from ..recipe import Field, RecipeError, merge, parse_overrides, validate_schema
 
-__all__ = ["TEACHER_NAMES", "teacher_config", "load_teacher_config", "dump_teacher_config", "build_model"]
+__all__ = ["TEACHER_NAMES", "teacher_config", "load_teacher_config", "dump_teacher_config", "scene_options",
+           "build_model"]
 
 # The shipped trained teacher of each backbone.
 TEACHER_NAMES = {"vggt": "vggt-s", "pi3": "pi3-s"}
@@ -78,6 +79,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "width": Field(int, 112, minimum=14),
             "min_views": Field(int, 2, minimum=2),
             "max_views": Field(int, 10, minimum=2),
+            "pan_min": Field(float, 20.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)
+            "pan_max": Field(float, 60.0, minimum=0.0),
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
@@ -85,7 +88,7 @@ def _schema(backbone: str) -> dict[str, Any]:
         },
         "train": {
             "steps": Field(int, 4000, minimum=1),
-            "lr": Field(float, 1e-3, minimum=0.0),
+            "lr": Field(float, 3e-4, minimum=0.0),  # at 1e-3 the pose estimate collapsed back to the mean
             "weight_decay": Field(float, 0.05, minimum=0.0),
             "warmup_steps": Field(int, 300, minimum=0),
             "max_grad_norm": Field(float, 1.0, minimum=0.0, nullable=True),
@@ -120,6 +123,8 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
             errors.append(f"data.{key}: {data[key]} is not a multiple of the patch size 14")
     if isinstance(data["min_views"], int) and isinstance(data["max_views"], int) and data["min_views"] > data["max_views"]:
         errors.append(f"data.min_views: {data['min_views']} is above data.max_views {data['max_views']}")
+    if isinstance(data["pan_min"], float) and isinstance(data["pan_max"], float) and data["pan_min"] > data["pan_max"]:
+        errors.append(f"data.pan_min: {data['pan_min']} is above data.pan_max {data['pan_max']}")
     model = cfg["model"]
     if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
         errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")
@@ -141,6 +146,12 @@ def load_teacher_config(path: str | Path, backbone: str | None = None, overrides
 
 def dump_teacher_config(cfg: dict[str, Any], path: str | Path) -> None:
     Path(path).write_text(yaml.safe_dump(cfg, sort_keys=False))
+
+
+def scene_options(data: dict[str, Any]) -> dict[str, Any]:
+    """`SyntheticScenes` keyword arguments of a configuration's ``data`` section beyond the sizes and seed (a card
+    written before the cameras' aim could turn has no pan: its teacher saw aims fixed at the centre)."""
+    return {"pan": (data.get("pan_min", 0.0), data.get("pan_max", 0.0))}
 
 
 def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from ..data.synthetic import SyntheticScenes
 from ..evaluate.metrics import depth_metrics, pointcloud_metrics, pose_metrics
+from .config import scene_options
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
@@ -73,7 +74,7 @@ def evaluate_teacher(adapter: Adapter, model: nn.Module, data: dict[str, Any], v
     model.eval()
     table: dict[str, Any] = {}
     for count in views:
-        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"])
+        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"], **scene_options(data))
         teacher_rows, baseline_rows = [], []
         for i in range(scenes):
             sample = dataset[i]

@@ -32,6 +32,7 @@ from ..distill.checkpoint import (
     truncate_jsonl,
 )
 from ..distill.schedule import warmup_cosine
+from .config import scene_options
 from .losses import pi3_loss, vggt_loss
 from .matching import AttentionTaps, patch_correspondences
 
@@ -50,7 +51,7 @@ def views_for_step(data: dict[str, Any], seed: int, step: int) -> int:
 def training_batch(data: dict[str, Any], step: int, indices: range) -> dict[str, Tensor]:
     """Samples ``indices`` of the global batch of ``step``, stacked: images (b, S, 3, H, W) and ground truth."""
     views = views_for_step(data, data["seed"], step)
-    scenes = SyntheticScenes(2**31 - 1, views, data["height"], data["width"], seed=data["seed"])
+    scenes = SyntheticScenes(2**31 - 1, views, data["height"], data["width"], seed=data["seed"], **scene_options(data))
     samples = [scenes[step * data["batch_size"] + i] for i in indices]
     return {k: torch.stack([s[k] for s in samples]) for k in _KEYS}
 

@@ -148,3 +148,22 @@ def test_dataloader_batches():
     assert batch["images"].shape == (2, 2, 3, 16, 24) and batch["extrinsics"].shape == (2, 2, 3, 4)
     assert batch["scene_id"] == ["synthetic/5/0", "synthetic/5/1"]
     assert len(data) == 3 and torch.equal(data[-1]["images"], data[2]["images"])
+
+
+def test_pan_turns_each_aim_about_the_vertical_and_the_whole_turn_is_the_drawn_one():
+    from primeify.data.synthetic import sample_cameras
+
+    def cameras(pan):
+        _, E = sample_cameras(torch.Generator().manual_seed(5), 6, 28, 28, pan=pan)
+        return -(E[:, :, :3].transpose(1, 2) @ E[:, :, 3:])[..., 0], E[:, 2, :3]  # centres, optical axes (S, 3)
+
+    centres, axes = cameras((0.0, 0.0))
+    panned_centres, panned = cameras((40.0, 40.0))
+    assert_close = torch.testing.assert_close
+    assert_close(panned_centres, centres)  # the same path: only where the cameras look changes
+    assert_close(panned[:, 1], axes[:, 1])  # a turn about the vertical keeps each axis' tilt
+    yaw = torch.rad2deg(torch.atan2(panned[:, 0], panned[:, 2]) - torch.atan2(axes[:, 0], axes[:, 2]))
+    yaw = (yaw + 180) % 360 - 180  # (S,) each view's turn, in (-180, 180]
+    assert abs(abs(float(yaw[-1] - yaw[0])) - 40.0) < 1e-3  # first to last view: the whole drawn turn
+    assert (yaw.abs() <= 40.0 + 1e-3).all() and float(yaw.abs().max()) > 5.0
+    assert not torch.equal(SyntheticScenes(1, 3, 28, 28)[0]["images"], SyntheticScenes(1, 3, 28, 28, pan=(0, 0))[0]["images"])
