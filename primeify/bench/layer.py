@@ -10,15 +10,16 @@ heads' quadratic share, the original quadratically with every head: `loglog_slop
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 
 from ..attention import PrimeAttention
-from ..policy import FixedPolicy, split_counts
+from ..policy import EXACT, MEAN, SURROGATE, FixedPolicy, StaticPolicy, split_counts
 from ..reference import ReferenceAttention, grid_positions
 from ..spec import AttentionSpec
 from .floor import FloorAttention
@@ -42,6 +43,8 @@ class LayerBenchResult:
     prime_s: float | None = None
     floor_s: float | None = None  # FloorAttention at the fixed policy's exact-head count
     error: str | None = None  # e.g. out of memory: no timings
+    static_s: float | None = None  # the same mix as a static plan (with ``static``)
+    compiled_s: float | None = None  # that static layer under torch.compile (with ``compile``)
 
     @property
     def speedup(self) -> float | None:
@@ -56,6 +59,14 @@ class LayerBenchResult:
     def floor_speedup(self) -> float | None:
         """The original's time over the floor's: the most routing could give at this mix."""
         return ratio(self.original_s, self.floor_s)
+
+    @property
+    def static_over_floor(self) -> float | None:
+        return ratio(self.static_s, self.floor_s)
+
+    @property
+    def compiled_over_floor(self) -> float | None:
+        return ratio(self.compiled_s, self.floor_s)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "prime_over_floor": self.over_floor,
@@ -75,6 +86,8 @@ def bench_layer(
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
     seed: int = 0,
+    static: bool = False,
+    compile: bool = False,
     log: Callable[[LayerBenchResult], None] | None = None,
 ) -> list[LayerBenchResult]:
     """Time one layer at each token count three ways in the same run (median after warm-up, round-robin).
@@ -94,6 +107,9 @@ def bench_layer(
         device: where to run.
         dtype: of the weights and the input.
         seed: of the weights and the input.
+        static: also time the mix as a static plan (`StaticPolicy`: no routing decision).
+        compile: also time that static layer under ``torch.compile`` (one graph without RoPE, whose tables are sized
+            from the positions; compiled once per token count, before the timed calls).
         log: called with each row as soon as it is measured.
     """
     torch.manual_seed(seed)
@@ -103,16 +119,26 @@ def bench_layer(
     prime.policy = policy
     counts = split_counts(heads, policy.fractions)
     floor = FloorAttention(prime, counts[2]).eval()
-    variants = {"original": base, "prime": prime, "floor": floor}
+    variants: dict[str, torch.nn.Module] = {"original": base, "prime": prime, "floor": floor}
+    if static or compile:
+        fixed = copy.deepcopy(prime)  # the same weights, its own policy
+        fixed.policy = StaticPolicy((MEAN,) * counts[0] + (SURROGATE,) * counts[1] + (EXACT,) * counts[2])
+        if static:
+            variants["static"] = fixed
+        if compile:
+            variants["compiled"] = cast(torch.nn.Module, torch.compile(fixed, fullgraph=not rope))
     rows = []
     for n in tokens:
         row = LayerBenchResult(n, dim, heads, counts)
         try:
             x, pos = _inputs(n, dim, rope, device, dtype)
             with torch.inference_mode():
+                if compile:
+                    variants["compiled"](x, pos=pos)  # compiles for this length, untimed
                 times = median_times({name: _call(module, x, pos) for name, module in variants.items()},
                                      warmup=warmup, repeats=repeats, device=device)
             row.original_s, row.prime_s, row.floor_s = (times[name] for name in VARIANTS)
+            row.static_s, row.compiled_s = times.get("static"), times.get("compiled")
         except Exception as exc:  # noqa: BLE001 - an out-of-memory row is reported, the others kept
             if not _is_oom(exc):
                 raise
@@ -158,15 +184,22 @@ def _cell(value: float | None, width: int, spec: str, unit: str = "") -> str:
     return f"{'-':>{width}}" if value is None else f"{value:{spec}}{unit}".rjust(width)
 
 
-def format_layer_bench(results: list[LayerBenchResult], header: bool = True) -> str:
+def format_layer_bench(results: list[LayerBenchResult], header: bool = True, static: bool = False,
+                       compiled: bool = False) -> str:
+    """The sweep as a table; ``static`` / ``compiled`` add the static plan's columns (seconds and over the floor)."""
+    extra = (f" {'static s':>9} {'static/floor':>13}" if static else "") + (
+        f" {'compiled s':>11} {'compiled/floor':>15}" if compiled else "")
     title = (f"{'tokens':>7} {'heads m/s/e':>12} {'original s':>11} {'prime s':>9} {'floor s':>9} "
-             f"{'speedup':>8} {'prime/floor':>12} {'floor speedup':>14}  note")
+             f"{'speedup':>8} {'prime/floor':>12} {'floor speedup':>14}{extra}  note")
     lines = [title, "-" * len(title)] if header else []
     for r in results:
         mix = "/".join(map(str, r.counts))
+        cells = (f" {_cell(r.static_s, 9, '.4f')} {_cell(r.static_over_floor, 13, '.2f', 'x')}" if static else "") + (
+            f" {_cell(r.compiled_s, 11, '.4f')} {_cell(r.compiled_over_floor, 15, '.2f', 'x')}" if compiled else "")
         lines.append(f"{r.tokens:>7} {mix:>12} {_cell(r.original_s, 11, '.4f')} {_cell(r.prime_s, 9, '.4f')} "
                      f"{_cell(r.floor_s, 9, '.4f')} {_cell(r.speedup, 8, '.2f', 'x')} "
-                     f"{_cell(r.over_floor, 12, '.2f', 'x')} {_cell(r.floor_speedup, 14, '.2f', 'x')}  {r.error or ''}")
+                     f"{_cell(r.over_floor, 12, '.2f', 'x')} {_cell(r.floor_speedup, 14, '.2f', 'x')}{cells}"
+                     f"  {r.error or ''}")
     return "\n".join(line.rstrip() for line in lines)
 
 

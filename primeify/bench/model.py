@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from ..attention import PrimeAttention
 from ..compare import heads_per_mode
 from ..merging import MergedAttention, SharedPlans
-from ..policy import MODE_NAMES
+from ..policy import MODE_NAMES, StaticPolicy
 from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
@@ -51,6 +51,7 @@ class ModelBenchRow:
     merge_s: float | None = None  # token merging around the original layers (with ``merge``)
     prime_merge_s: float | None = None  # token merging before Prime's routing
     merge_ratio: float | None = None  # the effective share of eligible tokens merged
+    static_s: float | None = None  # Prime with each layer frozen to the modes it routed to (with ``static``)
     mix: tuple[float, float, float] | None = None  # shares of all heads Prime sent to mean / surrogate / exact
     original_peak_bytes: int | None = None
     prime_peak_bytes: int | None = None
@@ -72,6 +73,10 @@ class ModelBenchRow:
         return ratio(self.original_s, self.prime_merge_s)
 
     @property
+    def static_speedup(self) -> float | None:
+        return ratio(self.original_s, self.static_s)
+
+    @property
     def limit(self) -> float | None:
         """The floor's speedup: the most any Prime layer could give at this mix (Amdahl)."""
         return ratio(self.original_s, self.floor_s)
@@ -83,7 +88,8 @@ class ModelBenchRow:
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "limit": self.limit, "of_limit": self.of_limit,
-                "merge_speedup": self.merge_speedup, "prime_merge_speedup": self.prime_merge_speedup}
+                "merge_speedup": self.merge_speedup, "prime_merge_speedup": self.prime_merge_speedup,
+                "static_speedup": self.static_speedup}
 
 
 class Swapper:
@@ -96,6 +102,8 @@ class Swapper:
         self.primes = prime_layers(model)
         self.originals = {path: layer.base for path, layer in self.primes.items()}
         self.floors: dict[str, nn.Module] = {}
+        self.policies = {path: layer.policy for path, layer in self.primes.items()}  # what "prime" runs
+        self.static: dict[str, StaticPolicy] = {}
         self.merged: dict[str, dict[str, MergedAttention]] = {}
         if merge is not None:
             merge_ratio, special, tokens, every = merge
@@ -110,13 +118,20 @@ class Swapper:
         """Floors at the exact-head counts of the Prime layers' last forward."""
         self.floors = {path: FloorAttention(layer, exact_heads(layer)) for path, layer in self.primes.items()}
 
+    def set_static(self) -> None:
+        """Static plans of the modes each Prime layer gave the first sample in its last forward."""
+        self.static = {path: StaticPolicy(tuple(layer.last_modes[0].tolist())) for path, layer in self.primes.items()
+                       if layer.last_modes is not None}
+
     def use(self, which: str) -> None:
-        """Put variant ``which`` ("original", "prime", "floor", "merge", "prime+merge") in place."""
+        """Put variant ``which`` ("original", "prime", "static", "floor", "merge", "prime+merge") in place."""
         modules: dict[str, nn.Module] | dict[str, PrimeAttention] | dict[str, MergedAttention] = (
-            self.originals if which == "original" else self.primes if which == "prime"
+            self.originals if which == "original" else self.primes if which in ("prime", "static")
             else self.floors if which == "floor" else self.merged[which])
         for path, module in modules.items():
             replace_module(self.model, path, module)
+        for path, layer in self.primes.items():
+            layer.policy = self.static.get(path, self.policies[path]) if which == "static" else self.policies[path]
 
 
 def bench_images(frames: int, height: int, width: int, device: torch.device) -> Tensor:
@@ -145,6 +160,7 @@ def bench_model(
     calibrate: bool = False,
     merge: float | None = None,
     merge_every: int = 1,
+    static: bool = False,
     special_tokens: int = 0,
     memory_probe: MemoryProbe | None = None,
     log: Callable[[ModelBenchRow], None] | None = None,
@@ -156,7 +172,8 @@ def bench_model(
     running exact attention (the ``min_tokens`` gate), so that Prime is never slower; `calibrated_min_tokens`
     then gives the gate these rows imply. With ``merge`` (a ratio; ``special_tokens`` per frame are never merged),
     token merging (`primeify.merging`) around the original layers and before Prime's routing are timed too,
-    ``merge_every`` consecutive layers sharing one plan.
+    ``merge_every`` consecutive layers sharing one plan. With ``static``, Prime with each layer frozen to the modes it
+    routed the row's input to (a static plan: no routing decision, the router only for the surrogate heads).
     Peak memory comes from ``memory_probe`` where given (on the CPU:
     a fresh process per measurement, `primeify.bench.peak`), else from this process (exact on a GPU).
     """
@@ -178,7 +195,10 @@ def bench_model(
             run("prime")  # the mix the floors copy
             row.mix = _mix(model)
             swap.set_floors()
-            times: dict[str, list[float]] = {name: [] for name in ("original", "prime", "floor", *swap.merged)}
+            if static:
+                swap.set_static()
+            names = ("original", "prime", *(("static",) if static else ()), "floor", *swap.merged)
+            times: dict[str, list[float]] = {name: [] for name in names}
             for i in range(warmup + repeats):
                 for which in times:
                     sync(device_t)
@@ -189,6 +209,7 @@ def bench_model(
                         times[which].append(time.perf_counter() - began)
             median = {name: statistics.median(t) for name, t in times.items()}
             row.original_s, row.prime_s, row.floor_s = median["original"], median["prime"], median["floor"]
+            row.static_s = median.get("static")
             if swap.merged:
                 row.merge_s, row.prime_merge_s = median["merge"], median["prime+merge"]
                 ratios = [m.last_effective_ratio for m in swap.merged["merge"].values()]
@@ -264,7 +285,8 @@ def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: 
     """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), with merging the
     speedups of merging alone and of merging before Prime, attention's share."""
     merging = any(r.merge_s is not None for r in rows) if merging is None else merging
-    extra = f" {'merge':>7} {'both':>7}" if merging else ""
+    static = any(r.static_s is not None for r in rows)
+    extra = (f" {'static':>7}" if static else "") + (f" {'merge':>7} {'both':>7}" if merging else "")
     title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'floor s':>9} {'speedup':>8} {'limit':>7} "
              f"{'of limit':>8} {'mix m/s/e %':>12}{extra} {'attn share':>10} "
              f"{'orig MiB':>9} {'prime MiB':>9} {'orig GFLOP':>11} {'prime GFLOP':>11}  note")
@@ -272,8 +294,9 @@ def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: 
     for r in rows:
         note = r.error or ("" if r.routed else "exact attention (below min_tokens)")
         mix = "/".join(f"{100 * m:.0f}" for m in r.mix) if r.mix else "-"
-        both = (f" {_fmt(r.merge_speedup, '>6.2f', unit='x')} {_fmt(r.prime_merge_speedup, '>6.2f', unit='x')}"
-                if merging else "")
+        both = ((f" {_fmt(r.static_speedup, '>6.2f', unit='x')}" if static else "")
+                + (f" {_fmt(r.merge_speedup, '>6.2f', unit='x')} {_fmt(r.prime_merge_speedup, '>6.2f', unit='x')}"
+                   if merging else ""))
         lines.append(f"{r.frames:>6} {r.tokens:>7} {_fmt(r.original_s, '>11.4f')} {_fmt(r.prime_s, '>9.4f')} "
                      f"{_fmt(r.floor_s, '>9.4f')} {_fmt(r.speedup, '>7.2f', unit='x')} {_fmt(r.limit, '>6.2f', unit='x')} "
                      f"{_fmt(r.of_limit, '>7.0%')} {mix:>12}{both} {_fmt(r.attention_share, '>9.1%')} "

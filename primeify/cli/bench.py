@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                            tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
                            warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
                            measure_flops=not args.no_flops, measure_memory=not args.no_memory, memory_probe=probe,
-                           calibrate=calibrate, merge=args.merge, merge_every=args.merge_every,
+                           calibrate=calibrate, merge=args.merge, merge_every=args.merge_every, static=args.static,
                            special_tokens=bench.adapter.special_tokens,
                            log=None if args.json else (lambda row: print(
                                format_model_bench([row], header=False, merging=args.merge is not None), flush=True)))
@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
               "mix Prime used; of limit: Prime's share of it" + (f"; merge / both: speedups of token merging at ratio "
               f"{args.merge} alone / before Prime (effective ratio {rows[-1].merge_ratio}, one plan per "
               f"{args.merge_every} layer{'s' if args.merge_every > 1 else ''})" if args.merge is not None
-              and rows else "") + ("; memory: peak above the weights, one fresh "
+              and rows else "") + ("; static: Prime frozen to the modes it routed each row's input to" if args.static
+                                   else "") + ("; memory: peak above the weights, one fresh "
                                                                   "process per figure" if cpu and not args.no_memory else ""))
     if args.plot:
         from ..plots import plot_latency
@@ -149,11 +150,14 @@ def run_layer(args: argparse.Namespace) -> int:
 
         pyplot()  # without matplotlib, fail now rather than after the sweep
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
+    columns = {"static": args.static, "compiled": args.compile}
     if not args.json:
-        print(format_layer_bench([]), flush=True)
+        print(format_layer_bench([], **columns), flush=True)
     results = bench_layer(args.tokens, dim=args.dim, heads=args.heads, fractions=args.fractions, qk_norm=args.qk_norm,
                           rope=args.rope, warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
-                          log=None if args.json else (lambda r: print(format_layer_bench([r], header=False), flush=True)))
+                          static=args.static, compile=args.compile,
+                          log=None if args.json else (lambda r: print(format_layer_bench([r], header=False, **columns),
+                                                                      flush=True)))
     point, slopes = crossover(results), loglog_slopes(results)
     if args.json:
         print(json.dumps({"device": args.device, "threads": torch.get_num_threads(), "fractions": args.fractions,
@@ -207,6 +211,9 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
                        help="with --merge: K consecutive global layers share one merge plan (LiteVGGT's cached merging; "
                        "matching costs about an eighth of dense attention per layer); default 1, every layer matches")
+    bench.add_argument("--static", action="store_true",
+                       help="also time Prime with each layer frozen to the modes it routed the row's input to (a static "
+                       "plan, as `calibrate --static` writes: no routing decision)")
     bench.add_argument("--lean", action="store_true",
                        help="keep only the intermediate layers the heads read, in both models (VGGT: 5 of 24); "
                        "backbones that keep nothing else run as usual")
@@ -229,6 +236,10 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     layer.add_argument("--warmup", type=int, default=1, help="untimed calls of each variant per token count")
     layer.add_argument("--repeats", type=int, default=5, help="timed calls of each variant per token count (median); "
                        "1 keeps a sweep to 64k tokens on a CPU within reach (the original alone takes minutes there)")
+    layer.add_argument("--static", action="store_true", help="also time the mix as a static plan (no routing decision)")
+    layer.add_argument("--compile", action="store_true",
+                       help="also time that static layer under torch.compile (one graph without --rope; compiled per "
+                       "token count before the timed calls)")
     layer.add_argument("--device", default="cpu")
     layer.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     layer.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -143,3 +143,24 @@ def test_the_scaling_plot_is_written(tmp_path):
     path = tmp_path / "scaling.png"
     plot_layer_scaling(rows, str(path))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_static_plan_and_its_compiled_graph_are_timed_beside_the_others(monkeypatch):
+    import torch
+
+    from primeify.bench.layer import bench_layer, format_layer_bench
+
+    compiled = []
+    real = torch.compile
+
+    def eager_compile(module, **kwargs):  # inductor would need a C++ toolchain: the graph is what is tested
+        compiled.append(kwargs)
+        return real(module, backend="eager", **kwargs)
+
+    monkeypatch.setattr(torch, "compile", eager_compile)
+    (row,) = bench_layer([96], dim=32, heads=4, qk_norm=True, warmup=0, repeats=1, static=True, compile=True)
+    assert compiled == [{"fullgraph": True}]  # without RoPE: one graph, or it raises
+    assert row.static_s > 0 and row.compiled_s > 0 and row.counts == (2, 2, 0)
+    assert row.static_over_floor == row.static_s / row.floor_s
+    table = format_layer_bench([row], static=True, compiled=True)
+    assert "static/floor" in table and "compiled/floor" in table

@@ -202,3 +202,22 @@ def test_the_memory_curve_goes_on_for_each_variant_until_its_process_fails(monke
     report = json.loads(capsys.readouterr().out)
     assert [r["frames"] for r in report["rows"]] == [2, 8]
     assert all(r["original_bytes"] > 0 and r["prime_bytes"] > 0 for r in report["rows"])
+
+
+def test_the_static_row_runs_prime_frozen_to_the_modes_it_routed_and_gives_the_policy_back():
+    from primeify.policy import FixedPolicy, StaticPolicy
+
+    adapter = get_adapter("vggt")
+    model = primeify.wrap(adapter.tiny_model(), "vggt")
+    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
+    layers = primeify.prime_layers(model)
+    seen = []
+    for layer in layers.values():
+        layer.router.register_forward_pre_hook(lambda m, args, kwargs, l=layer: seen.append(type(l.policy)),
+                                                with_kwargs=True)
+    (row,) = bench_model(adapter.forward, model, [3], height=28, width=28, tokens_per_frame=9, warmup=0, repeats=1,
+                         measure_flops=False, measure_memory=False, static=True)
+    assert row.static_s > 0 and row.static_speedup == pytest.approx(row.original_s / row.static_s)
+    assert StaticPolicy in seen and FixedPolicy in seen  # the static pass ran its plans, the Prime pass routed
+    assert all(isinstance(layer.policy, FixedPolicy) for layer in layers.values())  # given back
+    assert "static" in format_model_bench([row]).splitlines()[0]
