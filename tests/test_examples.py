@@ -18,3 +18,16 @@ def test_example_runs(script):
     mean, surrogate, exact = map(int, total[-1][1:4])
     if script.name == "distill_your_model.py":  # its calibrated thresholds route: no mode takes every head
         assert exact > 0 and mean > 0 and exact + surrogate + mean > max(mean, surrogate, exact)
+
+
+def test_the_gpu_script_names_only_options_the_command_line_has():
+    import shlex
+
+    from primeify.cli import _build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "examples" / "bench_gpu.sh").read_text().replace("\\\n", " ")
+    commands = [shlex.split(line)[1:] for line in text.splitlines() if line.startswith("primeify ")]
+    assert len(commands) == 2
+    parser = _build_parser()
+    for argv in commands:
+        parser.parse_args(argv)  # an unknown or misspelt option exits with status 2
