@@ -135,7 +135,7 @@ def _look_at(eye: Tensor, target: Tensor, roll: Tensor) -> Tensor:
 def sample_cameras(g: torch.Generator, views: int, height: int, width: int,
                    fov: tuple[float, float] = (50.0, 75.0),
                    sweep: tuple[float, float] = (20.0, 90.0),
-                   pan: tuple[float, float] = (20.0, 60.0)) -> tuple[Tensor, Tensor]:
+                   pan: tuple[float, float] = (0.0, 0.0)) -> tuple[Tensor, Tensor]:
     """Intrinsics (S, 3, 3) and world-to-camera extrinsics (S, 3, 4) along a jittered orbit.
 
     Args:
@@ -145,8 +145,8 @@ def sample_cameras(g: torch.Generator, views: int, height: int, width: int,
         sweep: range of the arc the cameras cover about the room's centre, in degrees.
         pan: range of how far the aim turns over the sequence, in degrees (either way, about the vertical,
             from a start within that turn of the centre): the cameras also look past the objects, so that a
-            rotation moves the image and not only the parallax between objects (teachers trained on aims fixed
-            at the centre never learned relative poses). (0, 0): always at the centre.
+            rotation moves the image and not only the parallax between objects. (0, 0), the default: always
+            at the centre, as the shipped teachers were trained.
     """
     hfov = math.radians(float(_uniform(g, *fov)))
     focal = 0.5 * width / math.tan(hfov / 2)
@@ -315,7 +315,7 @@ class SyntheticScenes(Dataset):
 
     def __init__(self, num_scenes: int, views: int, height: int, width: int, seed: int = 0, *,
                  fov: tuple[float, float] = (50.0, 75.0), sweep: tuple[float, float] = (20.0, 90.0),
-                 pan: tuple[float, float] = (20.0, 60.0), spheres: tuple[int, int] = (1, 3),
+                 pan: tuple[float, float] = (0.0, 0.0), spheres: tuple[int, int] = (1, 3),
                  boxes: tuple[int, int] = (1, 3)) -> None:
         if num_scenes < 1 or views < 1 or height < 1 or width < 1:
             raise ValueError(f"num_scenes, views, height and width must be >= 1, "

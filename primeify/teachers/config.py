@@ -79,8 +79,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "width": Field(int, 112, minimum=14),
             "min_views": Field(int, 2, minimum=2),
             "max_views": Field(int, 10, minimum=2),
-            "pan_min": Field(float, 20.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)
-            "pan_max": Field(float, 60.0, minimum=0.0),
+            "pan_min": Field(float, 0.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)
+            "pan_max": Field(float, 0.0, minimum=0.0),
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
@@ -88,7 +88,7 @@ def _schema(backbone: str) -> dict[str, Any]:
         },
         "train": {
             "steps": Field(int, 4000, minimum=1),
-            "lr": Field(float, 3e-4, minimum=0.0),  # at 1e-3 the pose estimate collapsed back to the mean
+            "lr": Field(float, 1e-3, minimum=0.0),
             "weight_decay": Field(float, 0.05, minimum=0.0),
             "warmup_steps": Field(int, 300, minimum=0),
             "max_grad_norm": Field(float, 1.0, minimum=0.0, nullable=True),

@@ -166,4 +166,6 @@ def test_pan_turns_each_aim_about_the_vertical_and_the_whole_turn_is_the_drawn_o
     yaw = (yaw + 180) % 360 - 180  # (S,) each view's turn, in (-180, 180]
     assert abs(abs(float(yaw[-1] - yaw[0])) - 40.0) < 1e-3  # first to last view: the whole drawn turn
     assert (yaw.abs() <= 40.0 + 1e-3).all() and float(yaw.abs().max()) > 5.0
-    assert not torch.equal(SyntheticScenes(1, 3, 28, 28)[0]["images"], SyntheticScenes(1, 3, 28, 28, pan=(0, 0))[0]["images"])
+    default = SyntheticScenes(1, 3, 28, 28)[0]["extrinsics"]
+    assert torch.equal(default, SyntheticScenes(1, 3, 28, 28, pan=(0, 0))[0]["extrinsics"])  # aims at the centre
+    assert not torch.equal(default, SyntheticScenes(1, 3, 28, 28, pan=(20, 60))[0]["extrinsics"])

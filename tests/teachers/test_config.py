@@ -16,7 +16,7 @@ def test_defaults_are_the_shipped_teachers_and_build():
 def test_every_problem_is_reported_at_once_with_the_closest_key():
     with pytest.raises(RecipeError) as info:
         teacher_config("vggt", ["model.embed_dmi=64", "data.height=100", "data.min_views=9", "data.max_views=4",
-                                "train.mixed_precision=fp8", "data.pan_min=70"])
+                                "train.mixed_precision=fp8", "data.pan_min=70", "data.pan_max=60"])
     errors = "\n".join(info.value.errors)
     assert "model.embed_dmi: unknown key; did you mean 'model.embed_dim'?" in errors
     assert "data.height: 100 is not a multiple of the patch size 14" in errors
@@ -31,9 +31,10 @@ def test_the_training_scenes_turn_the_aims_the_configuration_asks_for():
     from primeify.teachers.config import scene_options
     from primeify.teachers.trainer import training_batch
 
-    data = teacher_config("vggt", ["data.height=28", "data.width=28"])["data"]
+    data = teacher_config("vggt", ["data.height=28", "data.width=28", "data.pan_min=20", "data.pan_max=60"])["data"]
     assert scene_options(data) == {"pan": (20.0, 60.0)}
     assert scene_options({"height": 28}) == {"pan": (0.0, 0.0)}  # a card from before the aims turned
+    assert teacher_config("vggt")["data"]["pan_max"] == 0.0  # the shipped teachers' aims stay at the centre
     panned = training_batch(data, 0, range(1))["extrinsics"]
     fixed = training_batch({**data, "pan_min": 0.0, "pan_max": 0.0}, 0, range(1))["extrinsics"]
     assert not torch.allclose(panned, fixed)
