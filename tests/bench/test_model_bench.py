@@ -213,7 +213,7 @@ def test_the_static_row_runs_prime_frozen_to_the_modes_it_routed_and_gives_the_p
     layers = primeify.prime_layers(model)
     seen = []
     for layer in layers.values():
-        layer.router.register_forward_pre_hook(lambda m, args, kwargs, l=layer: seen.append(type(l.policy)),
+        layer.router.register_forward_pre_hook(lambda m, args, kwargs, owner=layer: seen.append(type(owner.policy)),
                                                 with_kwargs=True)
     (row,) = bench_model(adapter.forward, model, [3], height=28, width=28, tokens_per_frame=9, warmup=0, repeats=1,
                          measure_flops=False, measure_memory=False, static=True)
