@@ -281,11 +281,13 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> 
     return f"{value / scale:{spec}}{unit}"
 
 
-def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: bool | None = None) -> str:
-    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), with merging the
-    speedups of merging alone and of merging before Prime, attention's share."""
+def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: bool | None = None,
+                       static: bool | None = None) -> str:
+    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), the static plan's
+    speedup, with merging the speedups of merging alone and of merging before Prime, attention's share.
+    ``merging`` / ``static``: whether those columns are there (default: where a row has them)."""
     merging = any(r.merge_s is not None for r in rows) if merging is None else merging
-    static = any(r.static_s is not None for r in rows)
+    static = any(r.static_s is not None for r in rows) if static is None else static
     extra = (f" {'static':>7}" if static else "") + (f" {'merge':>7} {'both':>7}" if merging else "")
     title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'floor s':>9} {'speedup':>8} {'limit':>7} "
              f"{'of limit':>8} {'mix m/s/e %':>12}{extra} {'attn share':>10} "

@@ -74,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
         dtype_name = str(dtype).removeprefix("torch.")
         probe = _cpu_memory_probe(settings, dtype_name, args.lean) if cpu and not args.no_memory else None
         if not args.json:
-            print(f"\n{dtype_name} ({why})\n{format_model_bench([], merging=args.merge is not None)}", flush=True)
+            print(f"\n{dtype_name} ({why})\n{format_model_bench([], merging=args.merge is not None, static=args.static)}",
+                  flush=True)
         forward = bench.adapter.lean_forward if args.lean else bench.adapter.forward
         runs = bench_model(forward, bench.model, args.frames, height=bench.height, width=bench.width,
                            tokens_per_frame=bench.adapter.tokens_per_frame(bench.height, bench.width),
@@ -83,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
                            calibrate=calibrate, merge=args.merge, merge_every=args.merge_every, static=args.static,
                            special_tokens=bench.adapter.special_tokens,
                            log=None if args.json else (lambda row: print(
-                               format_model_bench([row], header=False, merging=args.merge is not None), flush=True)))
+                               format_model_bench([row], header=False, merging=args.merge is not None, static=args.static),
+                               flush=True)))
         gate = calibrated_min_tokens(runs) if calibrate else int(args.min_tokens)
         rows += runs
         report.append({"dtype": dtype_name, "why": why, "min_tokens": gate})

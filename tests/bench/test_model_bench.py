@@ -220,4 +220,6 @@ def test_the_static_row_runs_prime_frozen_to_the_modes_it_routed_and_gives_the_p
     assert row.static_s > 0 and row.static_speedup == pytest.approx(row.original_s / row.static_s)
     assert StaticPolicy in seen and FixedPolicy in seen  # the static pass ran its plans, the Prime pass routed
     assert all(isinstance(layer.policy, FixedPolicy) for layer in layers.values())  # given back
-    assert "static" in format_model_bench([row]).splitlines()[0]
+    header = format_model_bench([], static=True).splitlines()[0]
+    assert "static" in header and header == format_model_bench([row]).splitlines()[0]  # printed before the rows
+    assert len(format_model_bench([row], header=False, static=True)) <= len(header) + 1
