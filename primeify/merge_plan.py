@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["MergePlan", "MergeStats", "SharedPlans", "DST_STRIDE", "check_ratio", "partition", "bipartite_match",
+__all__ = ["MergePlan", "MergeStats", "SharedPlans", "shared_plans", "DST_STRIDE", "check_ratio", "partition", "bipartite_match",
            "plan_merge", "merge", "unmerge", "merge_positions"]
 
 DST_STRIDE = 4  # one extra destination per 4 patches of a later frame: FastVGGT's one per 2x2 cell
@@ -111,6 +111,16 @@ class SharedPlans:
         """Store the plan a group's leader matched."""
         if index == self.leader(index):
             self._plans[index] = (self._generation, key, plan, stats)
+
+
+def shared_plans(every: int) -> SharedPlans | None:
+    """`SharedPlans` for groups of ``every`` layers, or None for 1 (every layer matches for itself).
+
+    Raises:
+        ValueError: ``every`` is not an int >= 1.
+    """
+    plans = SharedPlans(every)
+    return plans if plans.every > 1 else None
 
 
 def partition(frames: int, tokens_per_frame: int, special: int, merge: int, *, protect_first_frame: bool = True,

@@ -50,6 +50,7 @@ from .merge_plan import (
     merge_positions,
     partition,
     plan_merge,
+    shared_plans,
     unmerge,
 )
 from .passthrough import PassThrough
@@ -323,9 +324,7 @@ def merge_tokens(
     if tokens_per_frame is not None and (isinstance(tokens_per_frame, bool) or not isinstance(tokens_per_frame, int)
                                          or tokens_per_frame <= special):
         raise ValueError(f"tokens_per_frame must be an int above the {special} special tokens; got {tokens_per_frame!r}")
-    shared: SharedPlans | None = SharedPlans(plan_every)  # checks plan_every
-    if shared is not None and shared.every == 1:
-        shared = None
+    shared = shared_plans(plan_every)  # checks plan_every
     layers = {path: MergedAttention(module, _spec(adapter, model, path, module), ratio, special,
                                     tokens_per_frame=tokens_per_frame, match=match,
                                     protect_first_frame=protect_first_frame, seed=seed, path=path, shared=shared,

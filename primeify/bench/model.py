@@ -25,7 +25,8 @@ from torch import Tensor, nn
 
 from ..attention import PrimeAttention
 from ..compare import heads_per_mode
-from ..merging import MergedAttention, SharedPlans
+from ..merge_plan import shared_plans
+from ..merging import MergedAttention
 from ..policy import MODE_NAMES, StaticPolicy
 from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
@@ -108,7 +109,7 @@ class Swapper:
         if merge is not None:
             merge_ratio, special, tokens, every = merge
             for name, inner in (("merge", self.originals), ("prime+merge", self.primes)):
-                shared = SharedPlans(every) if every > 1 else None
+                shared = shared_plans(every)
                 self.merged[name] = {path: MergedAttention(module, self.primes[path].spec, merge_ratio, special,
                                                            tokens_per_frame=tokens, path=path, shared=shared,
                                                            index=index)

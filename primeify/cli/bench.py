@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import UsageError, floats, ints, min_tokens_arg, model_arguments, positive_int
+from .common import UsageError, floats, ints, merge_arguments, min_tokens_arg, model_arguments
 
 __all__ = ["add_parser", "run", "run_layer"]
 
@@ -207,12 +207,7 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--without", type=lambda t: [n for n in t.split(",") if n], default=[],
                        help="top-level heads to skip in both models, e.g. point_head,track_head for a MapAnything-style "
                        "VGGT (with --dtype bfloat16 on a GPU: aggregator in bf16, camera and depth heads only)")
-    bench.add_argument("--merge", type=float, metavar="RATIO",
-                       help="also time token merging (FastVGGT-style, this share of the eligible tokens merged) around "
-                       "the original layers and before Prime's routing; the effective ratio is printed")
-    bench.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
-                       help="with --merge: K consecutive global layers share one merge plan (LiteVGGT's cached merging; "
-                       "matching costs about an eighth of dense attention per layer); default 1, every layer matches")
+    merge_arguments(bench, "also time (the effective ratio is printed)")
     bench.add_argument("--static", action="store_true",
                        help="also time Prime with each layer frozen to the modes it routed the row's input to (a static "
                        "plan, as `calibrate --static` writes: no routing decision)")

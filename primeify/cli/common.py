@@ -12,8 +12,8 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..data import SizedDataset
 
-__all__ = ["UsageError", "floats", "ints", "positive_int", "min_tokens_arg", "adapter_for", "teacher_for", "samples_for_args",
-           "with_matching_truth", "model_arguments", "run_arguments"]
+__all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "min_tokens_arg", "adapter_for",
+           "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
 
 
 class UsageError(Exception):
@@ -41,10 +41,23 @@ def ints(text: str) -> list[int]:
 
 
 def positive_int(text: str) -> int:
-    (value,) = ints(text) if "," not in text else (0,)
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected one positive integer, got {text!r}")
     return value
+
+
+def merge_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--merge RATIO`` and ``--merge-every K``; ``what``: what the ratio adds to the command's output."""
+    parser.add_argument("--merge", type=float, metavar="RATIO",
+                        help=f"{what}: token merging (FastVGGT-style, this share of the eligible tokens merged) alone "
+                        "and before Prime's routing")
+    parser.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
+                        help="with --merge: K consecutive global layers share one merge plan (LiteVGGT's cached merging; "
+                        "matching costs about an eighth of dense attention per layer); default 1, every layer matches")
 
 
 def min_tokens_arg(text: str) -> str:

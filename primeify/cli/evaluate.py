@@ -10,8 +10,8 @@ from .common import (
     UsageError,
     adapter_for,
     ints,
+    merge_arguments,
     model_arguments,
-    positive_int,
     samples_for_args,
     teacher_for,
     with_matching_truth,
@@ -109,11 +109,7 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     evaluate.add_argument("--policy", choices=["routed", "static"],
                           help="how Prime runs: routed by its thresholds, or the artifact's static plan (default: the "
                           "plan where the artifact has one)")
-    evaluate.add_argument("--merge", type=float, metavar="RATIO",
-                          help="add rows for token merging (FastVGGT-style, this share of the eligible tokens) alone "
-                          "and before Prime's routing (gives the table, as several --views do)")
-    evaluate.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
-                          help="with --merge: K consecutive global layers share one merge plan (default 1)")
+    merge_arguments(evaluate, "add table rows (as several --views, the table)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--plot", help="write the routing-per-layer figure to this PNG (needs matplotlib)")
