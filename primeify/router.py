@@ -111,7 +111,9 @@ def _inference_pool(q: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor)
     Both gates come from one matmul and one in-place tanh: sigmoid(u) = (1 + tanh(u / 2)) / 2, so U is halved
     and t (1 + tanh(U q / 2)) meets w / 2. On the CPU the tokens go chunk by chunk through one buffer
     (`token_chunks`), so the (B, H, N, 2h) gates never exist at once, and the softmax over the tokens runs
-    online (a running maximum rescales the partial sums), so each chunk of q is pooled while in cache.
+    online (a running maximum rescales the partial sums), so each chunk of q is pooled while in cache. In
+    bfloat16 or float16 only the gates' matmul runs in that dtype: the tanh, the gating product and the two
+    thin matmuls (one output row each) run in float32, where the CPU computes them about three times faster.
 
     Args:
         q: (B, H, N, d) queries.
@@ -121,22 +123,27 @@ def _inference_pool(q: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor)
     B, H, N, d = q.shape
     h, dtype, acc = w_out.shape[-1], w_out.dtype, _accumulation_dtype(q)
     gates = torch.cat([w_tanh, w_sigmoid * 0.5], dim=-1).transpose(-1, -2)  # (H, 2h, d): tokens along the columns
-    out = (w_out * 0.5).unsqueeze(-2)  # (H, 1, h)
-    chunks = token_chunks(N, B * H * 2 * h * w_out.element_size(), q.device)
-    buffer = q.new_empty(B * H * 2 * h * (chunks[0].stop - chunks[0].start), dtype=dtype)
+    out = (w_out * 0.5).unsqueeze(-2).to(acc)  # (H, 1, h)
+    chunks = token_chunks(N, B * H * 2 * h * 4, q.device)
+    longest = B * H * 2 * h * (chunks[0].stop - chunks[0].start)
+    buffer = q.new_empty(longest, dtype=dtype)
+    widened = q.new_empty(longest, dtype=acc) if dtype != acc else buffer  # the gates in float32
     peak = q.new_full((B, H, 1), float("-inf"), dtype=acc)  # running maximum of the logits
     total = q.new_zeros(B, H, 1, dtype=acc)  # sum of exp(logit - peak)
     pooled = q.new_zeros(B, H, 1, d, dtype=acc)  # sum of exp(logit - peak) q_i
     for chunk in chunks:
+        n = chunk.stop - chunk.start
         q_chunk = q[:, :, chunk]  # (B, H, n, d)
-        a = scratch(buffer, B, H, 2 * h, chunk.stop - chunk.start)  # (B, H, 2h, n)
-        t, u = torch.matmul(gates, q_chunk.to(dtype).transpose(-1, -2), out=a).tanh_().split(h, dim=-2)  # (B, H, h, n)
-        logits = torch.matmul(out, t.addcmul_(t, u)).squeeze(-2).to(acc)  # (B, H, n): t (1 + u) = 2 tanh(Wq) sigmoid(Uq)
+        a = torch.matmul(gates, q_chunk.to(dtype).transpose(-1, -2), out=scratch(buffer, B, H, 2 * h, n))  # (B, H, 2h, n)
+        if widened is not buffer:
+            a = scratch(widened, B, H, 2 * h, n).copy_(a)
+        t, u = a.tanh_().split(h, dim=-2)  # (B, H, h, n) each
+        logits = torch.matmul(out, t.addcmul_(t, u)).squeeze(-2)  # (B, H, n): t (1 + u) = 2 tanh(Wq) sigmoid(Uq)
         new_peak = torch.maximum(peak, logits.amax(dim=-1, keepdim=True))
         rescale = (peak - new_peak).exp()  # (B, H, 1); 0 before the first chunk
         weights = (logits - new_peak).exp()  # (B, H, n)
         total = total * rescale + weights.sum(dim=-1, keepdim=True)
-        pooled = pooled * rescale.unsqueeze(-1) + torch.matmul(weights.unsqueeze(-2).to(q.dtype), q_chunk).to(acc)
+        pooled = pooled * rescale.unsqueeze(-1) + torch.matmul(weights.unsqueeze(-2), q_chunk.to(acc))
         peak = new_peak
     return (pooled / total.unsqueeze(-1)).to(q.dtype)
 

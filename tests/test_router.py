@@ -38,6 +38,21 @@ def test_router_bf16_input_keeps_float32_saliency():
     assert r.dtype == s.dtype == torch.float32 and bool(torch.isfinite(s).all())
 
 
+def test_bf16_inference_follows_the_float64_reference_across_token_chunks(monkeypatch):
+    # bf16 gates' matmul, float32 for the rest; a small chunk size makes the online softmax span several chunks
+    monkeypatch.setattr("primeify.chunks.CPU_CHUNK_BYTES", 2 * 3 * 2 * 5 * 4 * 7)  # (B, H, 2h) float32: 7 tokens a chunk
+    router = randomize_(HeadRouter(3, 8, hidden=5), seed=2).to(torch.bfloat16)
+    q, k = torch.randn(2, 3, 40, 8, dtype=torch.bfloat16), torch.randn(2, 3, 40, 8, dtype=torch.bfloat16)
+    with torch.no_grad():
+        r, s = router(q, k)
+    for b in range(2):
+        for h in range(3):
+            w = (router.gate_tanh[h], router.gate_sigmoid[h], router.gate_out[h])
+            r_ref, s_ref = ref_router_head(q[b, h].double(), k[b, h].double(), *(t.double() for t in w))
+            assert_close(r[b, h].double(), r_ref, atol=2e-3, rtol=2e-2)
+            assert_close(s[b, h].double(), s_ref, atol=2e-3, rtol=2e-2)
+
+
 def test_inference_path_equals_the_autograd_path():
     router = HeadRouter(3, 8, hidden=5)
     torch.nn.init.normal_(router.gate_out)
