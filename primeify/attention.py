@@ -166,7 +166,9 @@ class PrimeAttention(PassThrough):
             self._check_routable(mask)
             y = self._static(q, k, v, self.policy)
             if not torch.compiler.is_compiling():  # a data-dependent check: outside compiled graphs only
-                self._check_finite(x, y.sum(dim=(1, 3), dtype=torch.float32))  # NaN anywhere reaches every head's sum
+                # Every mode mixes all tokens (a mean, a softmax over the keys, the router's pooling), so a NaN or
+                # Inf anywhere reaches the first token's output of every head: (B, H) values, not the whole output.
+                self._check_finite(x, y[:, 0].sum(dim=-1, dtype=torch.float32))
             self._record(self.policy.assign(B, x.device), None)
         elif isinstance(self.policy, LayerPolicy):  # e.g. stage 1 of distillation: the policy computes the layer
             self._check_routable(mask)
@@ -244,8 +246,8 @@ class PrimeAttention(PassThrough):
         exact, surrogate, mean = plan.heads(EXACT), plan.heads(SURROGATE), plan.heads(MEAN)
         if not torch.compiler.is_compiling() and self.surrogate.can_write_pairs(v):  # eager inference: the routed path
             r = v.new_zeros(B, H, N, dtype=torch.promote_types(v.dtype, torch.float32))  # read at surrogate heads only
-            if surrogate:
-                r[:, surrogate] = self.router(q[:, surrogate], k[:, surrogate], heads=surrogate)[0]
+            for run in _runs(surrogate):  # views of q and k, run by run of adjacent heads: no gathered copies
+                r[:, run] = self.router(q[:, run], k[:, run], heads=list(range(run.start, run.stop)))[0]
             return self._routed(q, k, v, r, plan.assign(B, v.device))  # per-head copies, chunked surrogate
         y = v.new_empty(B, N, H, d)  # one graph (torch.compile) or autograd: whole-tensor gathers and scatters
         if exact:
@@ -319,6 +321,17 @@ class PrimeAttention(PassThrough):
 def _pairs(modes: Tensor, mode: int) -> list[tuple[int, int]]:
     """(sample, head) of each pair of ``modes`` (B, H) in ``mode``, in (B, H) order."""
     return [(b, h) for b, h in (modes == mode).nonzero().tolist()]
+
+
+def _runs(heads: list[int]) -> list[slice]:
+    """Ascending ``heads`` as runs of adjacent indices: [1, 2, 3, 7] -> [slice(1, 4), slice(7, 8)]."""
+    runs: list[slice] = []
+    for h in heads:
+        if runs and runs[-1].stop == h:
+            runs[-1] = slice(runs[-1].start, h + 1)
+        else:
+            runs.append(slice(h, h + 1))
+    return runs
 
 
 def _gather(t: Tensor, pairs: list[tuple[int, int]]) -> Tensor:

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from helpers import randomize_
 
 from primeify.policy import EXACT, MEAN, SURROGATE
 from primeify.static import StaticPolicy, derive_plan
@@ -55,16 +56,18 @@ def test_a_plan_of_the_routed_modes_gives_the_routed_output_without_routing():
         layers = primeify.prime_layers(model)
         plan = {p: tuple(layer.last_modes[0].tolist()) for p, layer in layers.items()}
         apply_plan(model, plan)
-        calls = []
-        handles = [layer.router.register_forward_pre_hook(lambda m, a, k: calls.append(a[0].shape[1]), with_kwargs=True)
-                   for layer in layers.values()]
+        calls: dict[str, list[int]] = {path: [] for path in layers}
+        handles = [layer.router.register_forward_pre_hook(lambda m, a, k, path=path: calls[path].append(a[0].shape[1]),
+                                                          with_kwargs=True)
+                   for path, layer in layers.items()]
         static = adapter.forward(model, images)
     for handle in handles:
         handle.remove()
     for key in routed:
         assert_close(static[key], routed[key], rtol=1e-5, atol=1e-5, msg=key)
-    surrogate_heads = [sum(m == SURROGATE for m in modes) for modes in plan.values() if SURROGATE in modes]
-    assert calls == surrogate_heads  # the router ran only where a surrogate needs it, on those heads alone
+    # the router ran only where a surrogate needs it, on those heads alone (once per run of adjacent ones)
+    assert {p: sum(c) for p, c in calls.items()} == {p: sum(m == SURROGATE for m in modes) for p, modes in plan.items()}
+    assert sum(map(len, calls.values())) > 0
     assert all(isinstance(layer.policy, StaticPolicy) for layer in layers.values())
 
 
@@ -110,17 +113,19 @@ def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path
     assert not primeify.prime_layers(fresh)  # refused before any change
 
 
-def test_a_static_plan_still_refuses_non_finite_inputs():
+@pytest.mark.parametrize("modes", [(MEAN, EXACT), (SURROGATE, MEAN), (EXACT, SURROGATE)])
+@pytest.mark.parametrize("value, message", [(float("nan"), "1 NaN and 0 Inf"), (float("inf"), "0 NaN and 1 Inf")])
+def test_a_static_plan_still_refuses_non_finite_inputs_in_any_token(modes, value, message):
     from primeify.attention import PrimeAttention
     from primeify.errors import NonFiniteInputError
     from primeify.reference import ReferenceAttention
     from primeify.spec import AttentionSpec
 
     layer = PrimeAttention(ReferenceAttention(32, 2, qk_norm=False, rope=False), AttentionSpec()).eval()
-    layer.policy = StaticPolicy((MEAN, EXACT))
+    layer.policy = StaticPolicy(modes)
     x = torch.randn(1, 10, 32)
-    x[0, 3, 5] = float("nan")
-    with pytest.raises(NonFiniteInputError, match="1 NaN"):
+    x[0, 9, 5] = value  # the last token: the check reads the first token's outputs
+    with torch.no_grad(), pytest.raises(NonFiniteInputError, match=message):
         layer(x)
 
 
@@ -130,9 +135,10 @@ def test_a_static_layer_at_inference_takes_the_routed_layers_copies_with_the_sam
     from primeify.spec import AttentionSpec
 
     torch.manual_seed(0)
-    layer = PrimeAttention(ReferenceAttention(64, 4, qk_norm=True, rope=True), AttentionSpec()).eval()
-    layer.policy = StaticPolicy((SURROGATE, MEAN, EXACT, SURROGATE))
-    x = torch.randn(2, 96, 64)
+    layer = PrimeAttention(ReferenceAttention(96, 6, qk_norm=True, rope=True), AttentionSpec()).eval()
+    randomize_(layer.router, seed=1)  # trained-like gates: each head pools its own way
+    layer.policy = StaticPolicy((SURROGATE, MEAN, EXACT, SURROGATE, SURROGATE, MEAN))  # the router on runs [0], [3, 4]
+    x = torch.randn(2, 96, 96)
     pos = torch.randint(0, 10, (2, 96, 2))
     routed = []
     original = layer._routed
