@@ -124,10 +124,10 @@ def _inference_pool(q: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor)
     h, dtype, acc = w_out.shape[-1], w_out.dtype, _accumulation_dtype(q)
     gates = torch.cat([w_tanh, w_sigmoid * 0.5], dim=-1).transpose(-1, -2)  # (H, 2h, d): tokens along the columns
     out = (w_out * 0.5).unsqueeze(-2).to(acc)  # (H, 1, h)
-    chunks = token_chunks(N, B * H * 2 * h * 4, q.device)
+    chunks = token_chunks(N, B * H * 2 * h * acc.itemsize, q.device)
     longest = B * H * 2 * h * (chunks[0].stop - chunks[0].start)
     buffer = q.new_empty(longest, dtype=dtype)
-    widened = q.new_empty(longest, dtype=acc) if dtype != acc else buffer  # the gates in float32
+    widened = q.new_empty(longest, dtype=acc) if dtype != acc else buffer  # the gates in acc's dtype
     peak = q.new_full((B, H, 1), float("-inf"), dtype=acc)  # running maximum of the logits
     total = q.new_zeros(B, H, 1, dtype=acc)  # sum of exp(logit - peak)
     pooled = q.new_zeros(B, H, 1, d, dtype=acc)  # sum of exp(logit - peak) q_i
