@@ -60,16 +60,24 @@ def test_bench_model_needs_one_routing_source(capsys):
 
 
 def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower(capsys, monkeypatch):
-    import time
+    from types import SimpleNamespace
 
     from primeify.attention import PrimeAttention
+    from primeify.bench import model as bench_module
+
+    clock = [0.0]  # the benchmark's timer, faked (1 ms a reading): the timings must not depend on a busy machine
+
+    def perf_counter() -> float:
+        clock[0] += 1e-3
+        return clock[0]
 
     routed = PrimeAttention._routed
 
     def slow_routed(self, *args):  # routing made far slower than exact attention: calibration must notice
-        time.sleep(0.05)
+        clock[0] += 0.05
         return routed(self, *args)
 
+    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
     monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
     argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "2",
             "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json", "--no-memory"]

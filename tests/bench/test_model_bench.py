@@ -53,17 +53,27 @@ def test_original_timing_runs_the_original_modules():
 
 
 def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
-    import time
+    from types import SimpleNamespace
 
     from primeify.attention import PrimeAttention
+    from primeify.bench import model as bench_module
     from primeify.bench.model import calibrated_min_tokens
+
+    # A fake clock for the benchmark's timer: 1 ms per reading, plus 50 ms per routed layer call. The test checks
+    # what the calibration does with the timings, so they must not depend on how busy the machine is.
+    clock = [0.0]
+
+    def perf_counter() -> float:
+        clock[0] += 1e-3
+        return clock[0]
 
     routed = PrimeAttention._routed
 
     def slow_routed(self, *args):  # routing made deliberately slower than exact attention
-        time.sleep(0.05)  # far above the timing noise of a busy machine
+        clock[0] += 0.05
         return routed(self, *args)
 
+    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
     monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")
@@ -73,7 +83,7 @@ def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
     assert all(r.routed for r in plain) and all(r.prime_s > r.original_s for r in plain)
     calibrated = bench_model(adapter.forward, model, [1, 2], calibrate=True, **kwargs)
     assert not any(r.routed for r in calibrated)
-    # two layers, 50 ms of sleep each, gone from the re-timed (exact) rows
+    # two layers, 50 fake ms each, gone from the re-timed (exact) rows
     assert all(c.prime_s < p.prime_s - 0.05 for c, p in zip(calibrated, plain))
     assert calibrated_min_tokens(calibrated) is None and calibrated_min_tokens(plain) == 9
     assert all(layer.min_tokens == 0 for layer in primeify.prime_layers(model).values())  # gate restored
