@@ -101,3 +101,27 @@ class TinyAlternating(nn.Module):
 
 
 GLOBAL_TARGETS = [r"re:blocks\.\d*[13579]\.attn"]
+
+
+def slow_routing_on_a_fake_clock(monkeypatch, seconds: float = 0.05) -> None:
+    """The model benchmark's timer faked (1 ms a reading) and every routed layer call made ``seconds`` slower on
+    it: tests of what the benchmark does with timings must not depend on how busy the machine is."""
+    from types import SimpleNamespace
+
+    from primeify.attention import PrimeAttention
+    from primeify.bench import model as bench_module
+
+    clock = [0.0]
+
+    def perf_counter() -> float:
+        clock[0] += 1e-3
+        return clock[0]
+
+    routed = PrimeAttention._routed
+
+    def slow_routed(self, *args):
+        clock[0] += seconds
+        return routed(self, *args)
+
+    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
+    monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)

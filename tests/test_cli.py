@@ -7,6 +7,7 @@ import sys
 import time
 
 import pytest
+from helpers import slow_routing_on_a_fake_clock
 
 from primeify.cli import main
 
@@ -60,25 +61,7 @@ def test_bench_model_needs_one_routing_source(capsys):
 
 
 def test_bench_calibrates_min_tokens_so_prime_is_never_routed_where_it_is_slower(capsys, monkeypatch):
-    from types import SimpleNamespace
-
-    from primeify.attention import PrimeAttention
-    from primeify.bench import model as bench_module
-
-    clock = [0.0]  # the benchmark's timer, faked (1 ms a reading): the timings must not depend on a busy machine
-
-    def perf_counter() -> float:
-        clock[0] += 1e-3
-        return clock[0]
-
-    routed = PrimeAttention._routed
-
-    def slow_routed(self, *args):  # routing made far slower than exact attention: calibration must notice
-        clock[0] += 0.05
-        return routed(self, *args)
-
-    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
-    monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
+    slow_routing_on_a_fake_clock(monkeypatch)  # routing 50 fake ms slower per layer call
     argv = ["bench", "--backbone", "vggt", "--fractions", "0.5,0.25,0.25", "--frames", "1,2", "--repeats", "2",
             "--warmup", "0", "--height", "28", "--width", "28", "--no-flops", "--json", "--no-memory"]
     assert main(argv) == 0

@@ -1,4 +1,5 @@
 import pytest
+from helpers import slow_routing_on_a_fake_clock
 
 import primeify
 from primeify.adapters import get_adapter
@@ -53,28 +54,9 @@ def test_original_timing_runs_the_original_modules():
 
 
 def test_calibration_runs_exact_where_routing_is_slower(monkeypatch):
-    from types import SimpleNamespace
-
-    from primeify.attention import PrimeAttention
-    from primeify.bench import model as bench_module
     from primeify.bench.model import calibrated_min_tokens
 
-    # A fake clock for the benchmark's timer: 1 ms per reading, plus 50 ms per routed layer call. The test checks
-    # what the calibration does with the timings, so they must not depend on how busy the machine is.
-    clock = [0.0]
-
-    def perf_counter() -> float:
-        clock[0] += 1e-3
-        return clock[0]
-
-    routed = PrimeAttention._routed
-
-    def slow_routed(self, *args):  # routing made deliberately slower than exact attention
-        clock[0] += 0.05
-        return routed(self, *args)
-
-    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
-    monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
+    slow_routing_on_a_fake_clock(monkeypatch)  # routing 50 fake ms slower per layer call
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")
     primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
