@@ -135,7 +135,7 @@ def test_sigint_during_teacher_train_prints_where_it_stopped_and_how_to_resume(t
     out = tmp_path / "teacher"
     command = ["teacher", "train", "--backbone", "vggt", "--out", str(out), "model.embed_dim=32", "model.num_heads=2",
                "model.depth=1", "data.height=28", "data.width=28", "data.min_views=2", "data.max_views=3",
-               "train.checkpoint_every=2", "train.steps=100000"]
+               "train.checkpoint_every=2", "train.steps=100000", "camera_phase.steps=0"]
     code, err = interrupt(command, out, "checkpoint-4")
     assert_one_line_with_the_resume_command(code, err, out, command, "teacher vggt-s")
 

@@ -68,6 +68,12 @@ _LOSS = {
 }
 
 
+# vggt-s starts with a camera phase, and its training cameras' aims turn (a rotation then moves the image, not only
+# the parallax between objects): trained without either, its poses stayed at the training set's mean.
+_PHASE_STEPS = {"vggt": 2000, "pi3": 0}
+_PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
+
+
 def _schema(backbone: str) -> dict[str, Any]:
     return {
         "version": Field(int, 1, choices=(1,)),
@@ -80,7 +86,7 @@ def _schema(backbone: str) -> dict[str, Any]:
             "min_views": Field(int, 2, minimum=2),
             "max_views": Field(int, 10, minimum=2),
             "pan_min": Field(float, 0.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)
-            "pan_max": Field(float, 0.0, minimum=0.0),
+            "pan_max": Field(float, _PAN_MAX[backbone], minimum=0.0),
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
@@ -97,6 +103,15 @@ def _schema(backbone: str) -> dict[str, Any]:
             "checkpoint_every": Field(int, 100, minimum=1),
             "keep_checkpoints": Field(int, 2, minimum=1),
             "log_every": Field(int, 10, minimum=1),
+        },
+        # Camera loss alone for the first ``steps`` steps, on fewer views and at its own schedule, then ``train``'s
+        # steps with every loss and a fresh optimizer: from scratch the dense losses are learnt first and the poses
+        # stay at the training set's mean; a camera-only start learns them from the images (0 steps: no phase).
+        "camera_phase": {
+            "steps": Field(int, _PHASE_STEPS[backbone], minimum=0),
+            "lr": Field(float, 3e-4, minimum=0.0),
+            "warmup_steps": Field(int, 100, minimum=0),
+            "max_views": Field(int, 4, minimum=2),
         },
         "loss": _LOSS[backbone],
     }
@@ -125,6 +140,10 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
         errors.append(f"data.min_views: {data['min_views']} is above data.max_views {data['max_views']}")
     if isinstance(data["pan_min"], float) and isinstance(data["pan_max"], float) and data["pan_min"] > data["pan_max"]:
         errors.append(f"data.pan_min: {data['pan_min']} is above data.pan_max {data['pan_max']}")
+    phase = cfg["camera_phase"]
+    if (isinstance(phase["steps"], int) and phase["steps"] > 0 and isinstance(data["min_views"], int)
+            and isinstance(phase["max_views"], int) and data["min_views"] > phase["max_views"]):
+        errors.append(f"camera_phase.max_views: {phase['max_views']} is below data.min_views {data['min_views']}")
     model = cfg["model"]
     if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
         errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")

@@ -1,12 +1,14 @@
 """Held-out accuracy of a teacher against ground truth and against trivial baselines.
 
 The scenes are ``SyntheticScenes(seed=held_out_seed)``, a seed no training step draws from, so
-they are scene-disjoint from training. Per view count: depth AbsRel and delta < 1.25 after median
-alignment per frame and per sequence, relative pose RRA@30 / RTA@30 / AUC@30, and point accuracy,
-completeness and the Chamfer distance ``cd`` = acc + comp (the paper's CD) after a similarity alignment, on
-every second pixel in each direction (`POINT_STRIDE`). The baselines
-are measured the same way on the same scenes: a constant depth, identity cameras, and the points
-that constant depth gives through the true intrinsics from identity cameras.
+they are scene-disjoint from training, with the default cameras whatever the training drew (a
+turning aim, ``data.pan_*``, is a training choice, not a change of the benchmark). Per view count:
+depth AbsRel and delta < 1.25 after median alignment per frame and per sequence, relative pose
+RRA@30 / RTA@30 / AUC@30, and point accuracy, completeness and the Chamfer distance ``cd`` = acc +
+comp (the paper's CD) after a similarity alignment, on every second pixel in each direction
+(`POINT_STRIDE`). The baselines are measured the same way on the same scenes: a constant depth,
+identity cameras, and the points that constant depth gives through the true intrinsics from
+identity cameras.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from torch import Tensor, nn
 
 from ..data.synthetic import SyntheticScenes
 from ..evaluate.metrics import depth_metrics, pointcloud_metrics, pose_metrics
-from .config import scene_options
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
@@ -74,7 +75,7 @@ def evaluate_teacher(adapter: Adapter, model: nn.Module, data: dict[str, Any], v
     model.eval()
     table: dict[str, Any] = {}
     for count in views:
-        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"], **scene_options(data))
+        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"])
         teacher_rows, baseline_rows = [], []
         for i in range(scenes):
             sample = dataset[i]

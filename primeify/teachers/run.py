@@ -18,7 +18,7 @@ import torch
 
 from ..runs import RunFolder, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
-from .config import build_model, dump_teacher_config, load_teacher_config, scene_options, teacher_config
+from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 
 __all__ = ["train_teacher", "describe_run", "finish_teacher", "format_card", "EVAL_VIEWS"]
 
@@ -91,8 +91,7 @@ def finish_teacher(model: torch.nn.Module, cfg: dict[str, Any], out: Path, train
     data = cfg["data"]
     log(f"evaluating {cfg['name']} on {data['held_out_scenes']} held-out scenes at {', '.join(map(str, views))} views")
     card["accuracy"] = evaluate_teacher(adapter, stored, data, views)
-    scenes = SyntheticScenes(4, max(views), data["height"], data["width"], seed=data["held_out_seed"],
-                             **scene_options(data))
+    scenes = SyntheticScenes(4, max(views), data["height"], data["width"], seed=data["held_out_seed"])
     card["attention"] = {"views": max(views), "scenes": 4,
                          **attention_structure(adapter, stored, (scenes[i]["images"][None] for i in range(4)))}
     card["evaluation_seconds"] = time.perf_counter() - began

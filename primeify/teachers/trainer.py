@@ -4,8 +4,12 @@ Every step draws its view count S in [min_views, max_views] and its scenes from 
 step t renders ``SyntheticScenes(seed)[t * batch + i]`` seen by S cameras, so the data never
 repeats, any number of processes that divides the batch sees the same global batch, and a run
 resumed from a checkpoint replays exactly what an uninterrupted one would have seen. AdamW with
-linear warm-up and cosine decay. With ``loss.match`` > 0, the first ``loss.match_heads`` heads of
-every global layer are also trained towards the true correspondences (`primeify.teachers.matching`).
+linear warm-up and cosine decay. A ``camera_phase`` of P steps comes first: the camera loss alone
+(Pi3: with its local points, see ``_NOT_CAMERA``) on at most ``camera_phase.max_views`` views, with
+its own warm-up and cosine; at step P the optimizer starts afresh and every loss follows for
+``train.steps`` steps (P + ``train.steps`` in all). With ``loss.match`` > 0, the first
+``loss.match_heads`` heads of every global layer are also trained towards the true correspondences
+(`primeify.teachers.matching`).
 Checkpoints (weights, optimizer, scheduler, RNG) are the
 distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step.
 """
@@ -31,26 +35,35 @@ from ..distill.checkpoint import (
     set_rng_state,
     truncate_jsonl,
 )
-from ..distill.schedule import warmup_cosine
+from ..distill.schedule import warmup_cosine_factor
 from .config import scene_options
 from .losses import pi3_loss, vggt_loss
 from .matching import AttentionTaps, patch_correspondences
 
-__all__ = ["TeacherTrainer", "views_for_step", "training_batch"]
+__all__ = ["TeacherTrainer", "views_for_step", "training_batch", "total_steps"]
 
 _LOSSES = {"vggt": vggt_loss, "pi3": pi3_loss}
+# The loss weights that the camera phase sets to 0: every term but the camera's, and for Pi3 its local points', at
+# whose least-squares scale its translations are compared (untrained points would give that scale at random).
+_NOT_CAMERA = {"vggt": ("depth", "points", "match"), "pi3": ("conf", "match")}
 _KEYS = ("images", "depth", "world_points", "valid", "intrinsics", "extrinsics")
 
 
-def views_for_step(data: dict[str, Any], seed: int, step: int) -> int:
+def views_for_step(data: dict[str, Any], seed: int, step: int, max_views: int | None = None) -> int:
     """The view count of ``step``: uniform in [min_views, max_views], a function of (seed, step) only."""
     g = torch.Generator().manual_seed(seed * 1_000_003 + step)
-    return int(torch.randint(data["min_views"], data["max_views"] + 1, (1,), generator=g))
+    return int(torch.randint(data["min_views"], (max_views or data["max_views"]) + 1, (1,), generator=g))
 
 
-def training_batch(data: dict[str, Any], step: int, indices: range) -> dict[str, Tensor]:
-    """Samples ``indices`` of the global batch of ``step``, stacked: images (b, S, 3, H, W) and ground truth."""
-    views = views_for_step(data, data["seed"], step)
+def total_steps(cfg: dict[str, Any]) -> int:
+    """Every step of a run: the camera phase's, then ``train.steps``."""
+    return cfg["camera_phase"]["steps"] + cfg["train"]["steps"]
+
+
+def training_batch(data: dict[str, Any], step: int, indices: range, max_views: int | None = None) -> dict[str, Tensor]:
+    """Samples ``indices`` of the global batch of ``step``, stacked: images (b, S, 3, H, W) and ground truth
+    (``max_views``: a lower cap than ``data``'s, as in the camera phase)."""
+    views = views_for_step(data, data["seed"], step, max_views)
     scenes = SyntheticScenes(2**31 - 1, views, data["height"], data["width"], seed=data["seed"], **scene_options(data))
     samples = [scenes[step * data["batch_size"] + i] for i in indices]
     return {k: torch.stack([s[k] for s in samples]) for k in _KEYS}
@@ -90,14 +103,28 @@ class TeacherTrainer:
                    for path in adapter.targets(model)]
         return AttentionTaps(modules, self.cfg["loss"]["match_heads"], adapter.special_tokens)
 
+    def _schedule(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
+        """Warm-up and cosine over the camera phase at its own peak, then again over ``train.steps`` at ``train.lr``."""
+        t, phase = self.cfg["train"], self.cfg["camera_phase"]
+        first = warmup_cosine_factor(phase["warmup_steps"], phase["steps"])
+        rest = warmup_cosine_factor(t["warmup_steps"], t["steps"])
+        ratio = phase["lr"] / t["lr"] if t["lr"] else 0.0  # LambdaLR scales the optimizer's lr, train.lr
+
+        def factor(step: int) -> float:
+            return ratio * first(step) if step < phase["steps"] else rest(step - phase["steps"])
+
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
     def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
-        """Train to ``train.steps`` (from the latest checkpoint when ``resume``); returns a summary."""
+        """Train to `total_steps` (from the latest checkpoint when ``resume``); returns a summary."""
         from ..progress import Progress
 
-        acc, t = self.accelerator, self.cfg["train"]
+        acc, t, phase = self.accelerator, self.cfg["train"], self.cfg["camera_phase"]
         params = list(self.raw_model.parameters())
         optimizer = torch.optim.AdamW(params, lr=t["lr"], weight_decay=t["weight_decay"])
-        schedule = warmup_cosine(optimizer, t["warmup_steps"], t["steps"])
+        schedule = self._schedule(optimizer)
+        camera_only = {**self.cfg["loss"], **dict.fromkeys(_NOT_CAMERA[self.cfg["backbone"]], 0.0)}
+        steps = total_steps(self.cfg)
         start, history, seconds, skipped = 0, [], 0.0, 0
         if resume:
             path = latest_checkpoint(self.out_dir)
@@ -117,17 +144,22 @@ class TeacherTrainer:
         model.train()
         began = time.perf_counter() - seconds
         rank = acc.process_index
-        bar = Progress(t["steps"], start, f"teacher {self.cfg['name']}", disable=not acc.is_main_process)
+        bar = Progress(steps, start, f"teacher {self.cfg['name']}", disable=not acc.is_main_process)
         taps = self._taps()
-        for step in range(start, t["steps"]):
-            batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local))
+        for step in range(start, steps):
+            in_phase = step < phase["steps"]
+            if step == phase["steps"] > 0:  # the full losses start from a fresh optimizer (a resume here too)
+                optimizer.state.clear()
+            weights = camera_only if in_phase else self.cfg["loss"]
+            batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local),
+                                   phase["max_views"] if in_phase else None)
             batch = {k: v.to(acc.device) for k, v in batch.items()}
             with acc.autocast():
                 outputs = flatten_outputs(model(batch["images"]))
-                terms = self.loss_fn(outputs, batch, self.cfg["loss"])
+                terms = self.loss_fn(outputs, batch, weights)
                 if taps is not None:
                     match = taps.loss(patch_correspondences(batch, self.adapter.patch_size))
-                    total = terms.pop("total") + self.cfg["loss"]["match"] * match
+                    total = terms.pop("total") + weights["match"] * match
                     terms = {**terms, "match": match, "total": total}
             acc.backward(terms["total"])
             bad = float(not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params))
@@ -153,7 +185,7 @@ class TeacherTrainer:
                 append_jsonl(self.log_file, {"step": step + 1, "views": batch["images"].shape[1],
                                              "lr": schedule.get_last_lr()[0], "time": time.perf_counter() - began,
                                              **record})
-            if (step + 1) % t["checkpoint_every"] == 0 or step + 1 == t["steps"]:
+            if (step + 1) % t["checkpoint_every"] == 0 or step + 1 == steps:
                 state = {"step": step + 1, "history": history, "seconds": time.perf_counter() - began,
                          "skipped": skipped, "scheduler": schedule.state_dict()}
                 checkpoint_all_processes(acc, self.out_dir, step + 1, weights=self.raw_model.state_dict(),
@@ -165,5 +197,5 @@ class TeacherTrainer:
             taps.remove()
         self.raw_model.eval()
         losses = {k: sum(h[k] for h in history) / len(history) for k in history[-1]} if history else {}
-        return {"steps": t["steps"], "seconds": time.perf_counter() - began, "skipped_steps": skipped,
+        return {"steps": steps, "seconds": time.perf_counter() - began, "skipped_steps": skipped,
                 "final_losses": losses, "processes": acc.num_processes}

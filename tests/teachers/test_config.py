@@ -34,7 +34,7 @@ def test_the_training_scenes_turn_the_aims_the_configuration_asks_for():
     data = teacher_config("vggt", ["data.height=28", "data.width=28", "data.pan_min=20", "data.pan_max=60"])["data"]
     assert scene_options(data) == {"pan": (20.0, 60.0)}
     assert scene_options({"height": 28}) == {"pan": (0.0, 0.0)}  # a card from before the aims turned
-    assert teacher_config("vggt")["data"]["pan_max"] == 0.0  # the shipped teachers' aims stay at the centre
+    assert teacher_config("pi3")["data"]["pan_max"] == 0.0 < teacher_config("vggt")["data"]["pan_max"]  # as shipped
     panned = training_batch(data, 0, range(1))["extrinsics"]
     fixed = training_batch({**data, "pan_min": 0.0, "pan_max": 0.0}, 0, range(1))["extrinsics"]
     assert not torch.allclose(panned, fixed)
@@ -50,3 +50,14 @@ def test_a_conflicting_backbone_is_an_error_not_an_override():
         teacher_config("vggt", ["backbone=pi3"])
     with pytest.raises(RecipeError, match="has no teacher configuration; allowed: vggt, pi3"):
         teacher_config("da3")
+
+
+def test_held_out_scenes_keep_the_default_cameras_whatever_the_training_drew():
+    from primeify.adapters import get_adapter
+    from primeify.teachers.evaluate import evaluate_teacher
+
+    small = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28"]
+    model = build_model(teacher_config("vggt", small), seed=0)
+    reports = [evaluate_teacher(get_adapter("vggt"), model, teacher_config("vggt", [*small, *pan])["data"], (3,), 1)
+               for pan in (["data.pan_min=0", "data.pan_max=0"], ["data.pan_min=20", "data.pan_max=60"])]
+    assert reports[0] == reports[1]

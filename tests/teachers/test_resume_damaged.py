@@ -9,7 +9,7 @@ from primeify.teachers.trainer import TeacherTrainer
 
 TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
         "data.min_views=2", "data.max_views=3", "train.warmup_steps=2", "train.steps=6", "train.checkpoint_every=2",
-        "train.keep_checkpoints=3"]
+        "train.keep_checkpoints=3", "camera_phase.steps=0"]
 
 
 def train(out, resume=False):

@@ -17,7 +17,7 @@ from primeify.cli import main
 
 TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
         "data.min_views=2", "data.max_views=3", "data.held_out_scenes=1", "train.warmup_steps=2",
-        "train.checkpoint_every=2", "train.log_every=1"]
+        "train.checkpoint_every=2", "train.log_every=1", "camera_phase.steps=0"]
 COMMAND = [sys.executable, "-m", "primeify", "teacher", "train", "--backbone", "vggt"]
 
 

@@ -1,0 +1,89 @@
+"""The camera phase: camera loss alone on fewer views at its own schedule, then every loss from a fresh optimizer."""
+
+import json
+import math
+
+import pytest
+from torch.testing import assert_close
+
+from primeify.distill.checkpoint import load_checkpoint
+from primeify.recipe import RecipeError
+from primeify.teachers.config import build_model, teacher_config
+from primeify.teachers.trainer import TeacherTrainer, total_steps, views_for_step
+
+TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
+        "data.min_views=2", "data.max_views=5", "train.lr=1e-3", "train.warmup_steps=2", "train.steps=4",
+        "train.checkpoint_every=2", "train.keep_checkpoints=5", "train.log_every=1", "camera_phase.steps=4",
+        "camera_phase.lr=3e-4", "camera_phase.warmup_steps=2", "camera_phase.max_views=2"]
+
+
+class Stop(Exception):
+    pass
+
+
+def train(out, backbone="vggt", resume=False, stop_at=None, extra=()):
+    cfg = teacher_config(backbone, [*TINY, *extra])
+    model = build_model(cfg, seed=cfg["train"]["seed"])
+
+    def on_step(step):
+        if step == stop_at:
+            raise Stop
+
+    try:
+        TeacherTrainer(model, cfg, out).fit(resume=resume, on_step=on_step)
+    except Stop:
+        pass
+    return model.state_dict()
+
+
+def log(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def cosine(step, warmup, total, peak):
+    return peak * min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, total) / total))
+
+
+@pytest.mark.parametrize("backbone", ["vggt", "pi3"])
+def test_the_phase_trains_the_camera_alone_on_its_views_then_every_loss(tmp_path, backbone):
+    train(tmp_path, backbone)
+    rows = log(tmp_path)
+    weights = teacher_config(backbone)["loss"]
+    kept = ["camera"] + (["points"] if backbone == "pi3" else [])  # Pi3's translations are read at its points' scale
+    assert [r["step"] for r in rows] == list(range(1, 9))
+    for row in rows[:4]:  # camera only, at most camera_phase.max_views views
+        assert row["views"] == 2
+        assert_close(row["total"], sum(weights[k] * row[k] for k in kept), rtol=1e-6, atol=0)
+    assert all(abs(r["total"] - sum(weights[k] * r[k] for k in kept)) > 1e-4 for r in rows[4:])  # all count again
+    # lr of step s is logged after its update: the scheduler has moved on to s + 1 (0-based)
+    expected = [cosine(s, 2, 4, 3e-4) for s in range(1, 4)] + [cosine(s, 2, 4, 1e-3) for s in range(0, 4)]
+    assert_close([r["lr"] for r in rows[:7]], expected, rtol=1e-6, atol=1e-12)
+
+
+def test_a_run_stopped_at_the_phase_boundary_resumes_to_the_same_weights(tmp_path):
+    reference = train(tmp_path / "whole")
+    train(tmp_path / "stopped", stop_at=4)  # checkpoint-4 holds the camera phase's optimizer state
+    resumed = train(tmp_path / "stopped", resume=True)
+    assert resumed.keys() == reference.keys()
+    for name in reference:
+        assert_close(resumed[name], reference[name], atol=0, rtol=0, msg=name)
+
+
+def test_the_full_losses_start_from_a_fresh_optimizer(tmp_path):
+    assert total_steps(teacher_config("vggt", TINY)) == 8
+    train(tmp_path)
+    counts = {float(s["step"]) for s in load_checkpoint(tmp_path / "checkpoint-8", 0)["optimizer"]["state"].values()}
+    assert counts == {4.0}  # AdamW's moments count the 4 full-loss steps only
+
+
+def test_phase_views_and_refusals():
+    data = teacher_config("vggt", TINY)["data"]
+    assert all(views_for_step(data, 0, s, 2) == 2 for s in range(20))
+    assert max(views_for_step(data, 0, s) for s in range(50)) > 2
+    with pytest.raises(RecipeError) as info:
+        teacher_config("vggt", ["camera_phase.steps=10", "camera_phase.max_views=2", "data.min_views=3",
+                                "camera_phase.max_veiws=3"])
+    errors = "\n".join(info.value.errors)
+    assert "camera_phase.max_views: 2 is below data.min_views 3" in errors
+    assert "did you mean 'camera_phase.max_views'" in errors
+    assert teacher_config("vggt", ["data.min_views=5", "camera_phase.steps=0"])["camera_phase"]["max_views"] == 4  # off
