@@ -152,7 +152,7 @@ class TeacherTrainer:
                 optimizer.state.clear()
             weights = camera_only if in_phase else self.cfg["loss"]
             batch = training_batch(self.cfg["data"], step, range(rank * self.local, (rank + 1) * self.local),
-                                   phase["max_views"] if in_phase else None)
+                                   min(phase["max_views"], self.cfg["data"]["max_views"]) if in_phase else None)
             batch = {k: v.to(acc.device) for k, v in batch.items()}
             with acc.autocast():
                 outputs = flatten_outputs(model(batch["images"]))
