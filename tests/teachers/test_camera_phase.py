@@ -87,3 +87,11 @@ def test_phase_views_and_refusals():
     assert "camera_phase.max_views: 2 is below data.min_views 3" in errors
     assert "did you mean 'camera_phase.max_views'" in errors
     assert teacher_config("vggt", ["data.min_views=5", "camera_phase.steps=0"])["camera_phase"]["max_views"] == 4  # off
+
+
+def test_the_phase_never_draws_more_views_than_the_data_allows(tmp_path):
+    capped = ["data.max_views=3", "camera_phase.max_views=4", "camera_phase.steps=8", "train.steps=1"]
+    data = teacher_config("vggt", [*TINY, *capped])["data"]
+    assert any(views_for_step(data, 0, s, 4) == 4 for s in range(8))  # uncapped, the phase would draw 4
+    train(tmp_path, extra=capped)
+    assert {r["views"] for r in log(tmp_path)[:8]} <= {2, 3}
