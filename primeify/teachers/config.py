@@ -72,6 +72,8 @@ _LOSS = {
 # the parallax between objects): trained without either, its poses stayed at the training set's mean.
 _PHASE_STEPS = {"vggt": 2000, "pi3": 0}
 _PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
+# Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
+_PREDATED = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
 
 
 def _schema(backbone: str) -> dict[str, Any]:
@@ -153,10 +155,16 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
 
 
 def load_teacher_config(path: str | Path, backbone: str | None = None, overrides: Sequence[str] = ()) -> dict[str, Any]:
-    """A configuration saved by `dump_teacher_config` (a run's ``teacher.yaml``), validated again."""
+    """A configuration saved by `dump_teacher_config` (a run's ``teacher.yaml``), validated again.
+
+    A key the saved file predates (`_PREDATED`) takes the value that run trained with, not today's default, so that
+    ``--resume`` continues the run it was started as."""
     raw = yaml.safe_load(Path(path).read_text()) or {}
     if not isinstance(raw, dict):
         raise RecipeError(["expected a mapping"], str(path))
+    for section, keys in _PREDATED.items():
+        if isinstance(raw.get(section, {}), dict):
+            raw[section] = {**keys, **raw.get(section, {})}
     found = raw.get("backbone")
     if backbone is not None and found not in (None, backbone):
         raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], str(path))

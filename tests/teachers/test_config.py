@@ -61,3 +61,19 @@ def test_held_out_scenes_keep_the_default_cameras_whatever_the_training_drew():
     reports = [evaluate_teacher(get_adapter("vggt"), model, teacher_config("vggt", [*small, *pan])["data"], (3,), 1)
                for pan in (["data.pan_min=0", "data.pan_max=0"], ["data.pan_min=20", "data.pan_max=60"])]
     assert reports[0] == reports[1]
+
+
+def test_a_saved_configuration_keeps_what_it_trained_with_for_keys_it_predates(tmp_path):
+    import yaml
+
+    from primeify.teachers.config import dump_teacher_config, load_teacher_config
+
+    cfg = teacher_config("vggt")
+    assert cfg["camera_phase"]["steps"] > 0 and cfg["data"]["pan_max"] > 0  # today's defaults
+    old = {k: v for k, v in cfg.items() if k != "camera_phase"}
+    old["data"] = {k: v for k, v in cfg["data"].items() if not k.startswith("pan_")}
+    (tmp_path / "old.yaml").write_text(yaml.safe_dump(old))
+    loaded = load_teacher_config(tmp_path / "old.yaml", "vggt")
+    assert loaded["camera_phase"]["steps"] == 0 and loaded["data"]["pan_max"] == 0.0
+    dump_teacher_config(cfg, tmp_path / "new.yaml")  # a configuration with every key loads as saved
+    assert load_teacher_config(tmp_path / "new.yaml", "vggt") == cfg
