@@ -73,7 +73,7 @@ _LOSS = {
 _PHASE_STEPS = {"vggt": 2000, "pi3": 0}
 _PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
 # Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
-_PREDATED = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
+_PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
 
 
 def _schema(backbone: str) -> dict[str, Any]:
