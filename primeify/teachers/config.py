@@ -162,9 +162,7 @@ def load_teacher_config(path: str | Path, backbone: str | None = None, overrides
     raw = yaml.safe_load(Path(path).read_text()) or {}
     if not isinstance(raw, dict):
         raise RecipeError(["expected a mapping"], str(path))
-    for section, keys in _PREDATED.items():
-        if isinstance(raw.get(section, {}), dict):
-            raw[section] = {**keys, **raw.get(section, {})}
+    raw = merge(_PREDATED, raw)  # teacher_config copies raw before it changes anything
     found = raw.get("backbone")
     if backbone is not None and found not in (None, backbone):
         raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], str(path))
