@@ -72,9 +72,9 @@ _LOSS = {
 # the parallax between objects): trained without either, its poses stayed at the training set's mean.
 _PHASE_STEPS = {"vggt": 2000, "pi3": 0}
 _PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
-# pi3-s's relative poses start to fall only after about 2000 steps, once its local points are good (at 4000 steps
-# it stopped at AUC@30 0.258 at 8 views, still improving): it trains 7000.
-_TRAIN_STEPS = {"vggt": 4000, "pi3": 7000}
+# Poses are learnt late, after the local geometry (pi3-s's relative poses start to fall only after about 2000 steps):
+# 4000 full-loss steps left both teachers' poses still improving (AUC@30 at 8 views 0.150 and 0.258 at 4000 steps).
+_TRAIN_STEPS = {"vggt": 6000, "pi3": 7000}
 # Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
 _PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
 
