@@ -63,6 +63,8 @@ _LOSS = {
         "points": Field(float, 1.0, minimum=0.0),  # local points, scale-aligned
         "conf": Field(float, 0.1, minimum=0.0),
         "gradient": Field(float, 1.0, minimum=0.0),
+        # every view's points carried into the first view's frame by the predicted poses (relative errors)
+        "global_points": Field(float, 0.0, minimum=0.0),
         **_MATCH,
     },
 }

@@ -122,6 +122,21 @@ def _relative(c2w: Tensor) -> Tensor:
     return torch.linalg.inv(c2w)[:, :, None] @ c2w[:, None, :]
 
 
+def _global_points_error(local: Tensor, to_first: Tensor, scale: Tensor, target: Tensor, depth: Tensor,
+                         mask: Tensor) -> Tensor:
+    """Mean relative error of every view's points carried into the first view's frame by the predicted poses.
+
+    Args:
+        local: (B, S, H, W, 3) predicted local points; to_first: (B, S, 4, 4) predicted inv(P_0) P_j;
+        scale: (B,) the local points' least-squares scale; target: (B, S, H, W, 3) true points in the first
+        camera's frame; depth: (B, S, H, W) true depth (the errors are relative to it); mask: (B, S, H, W).
+    """
+    rot, trans = to_first[..., :3, :3], to_first[..., :3, 3]  # (B, S, 3, 3), (B, S, 3)
+    first = torch.einsum("bsij,bshwj->bshwi", rot, local) + trans[:, :, None, None]  # (B, S, H, W, 3)
+    err = (first * scale[:, None, None, None, None] - target) / depth[..., None].clamp_min(1e-3)
+    return _masked_mean(err.abs().sum(-1), mask)
+
+
 def pi3_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dict[str, float]) -> dict[str, Tensor]:
     """Loss terms of the Pi3 teacher (``total`` is their weighted sum); see the module docstring."""
     gt = normalise_scene(batch)
@@ -150,6 +165,8 @@ def pi3_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dict
     t_scale = scale.clamp(0.1, 10.0)[:, None, None, None]
     translation = F.smooth_l1_loss(rel_pred[..., :3, 3] * t_scale, rel_gt[..., :3, 3], beta=0.1)
     terms = {"camera": rotation + translation, "points": points + 0.1 * drift, "conf": conf}
+    if weights.get("global_points"):
+        terms["global_points"] = _global_points_error(pred, rel_pred[:, 0], scale, gt["points"], target[..., 2], m)
     terms["total"] = sum(weights[k] * v for k, v in terms.items())
     return terms
 

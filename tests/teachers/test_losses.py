@@ -98,3 +98,26 @@ def test_log_depth_errors_are_relative_to_the_depth(batch):
     scaled = dict(out, depth=out["depth"] * 1.1)  # 10 % everywhere: log 1.1 at every valid pixel, no gradient
     loss = vggt_loss(scaled, batch, {**VGGT_WEIGHTS, "log_depth": True})["depth"].item()
     assert loss == pytest.approx(math.log(1.1), rel=1e-4)
+
+
+def test_pi3_global_points_are_blind_to_the_frame_and_count_a_wrong_pose_at_every_pixel(batch):
+    gt = normalise_scene(batch)
+    frame = torch.eye(4)
+    frame[:3, 3] = torch.tensor([0.5, 0.2, -1.0])
+    c2w = frame @ _c2w(batch, gt)  # the true cameras in another world frame
+    weights = {**PI3_WEIGHTS, "global_points": 1.0}
+    c2w[..., :3, 3] *= 2.0  # ... at twice the truth's scale, as the points below: nothing is wrong
+    out = {"local_points": gt["local_points"] * 2.0, "camera_poses": c2w, "conf": torch.zeros(*gt["depth"].shape, 1)}
+    assert pi3_loss(out, batch, weights)["global_points"].item() == pytest.approx(0.0, abs=1e-5)
+    moved = out["camera_poses"].clone()
+    moved[:, 1, :3, 3] += torch.tensor([0.2, 0.0, 0.0])  # the second camera 0.2 off (0.1 at the truth's scale)
+    got = pi3_loss(dict(out, camera_poses=moved), batch, weights)["global_points"]
+    # brute force: only view 1's points move, each by 0.1 (the first camera looks along the world axes), relative to
+    # its true depth
+    expected = []
+    for b in range(2):
+        valid = batch["valid"][b]
+        per_pixel = torch.zeros(valid.shape)
+        per_pixel[1] = 0.1 / gt["depth"][b, 1].clamp_min(1e-3)
+        expected.append(per_pixel[valid].mean())
+    assert_close(got, torch.stack(expected).mean(), atol=1e-5, rtol=1e-4)
