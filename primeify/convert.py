@@ -136,6 +136,17 @@ def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | No
     return wanted
 
 
+def _teacher_size(backbone: str) -> list[str]:
+    """The demonstration renders its scenes at the shipped teacher's own resolution (the recipe's without one)."""
+    from .teachers.card import read_card, shipped_teacher_dir
+
+    folder = shipped_teacher_dir(backbone)
+    if folder is None:
+        return []
+    data = read_card(folder)["config"]["data"]
+    return [f"data.height={data['height']}", f"data.width={data['width']}"]
+
+
 def _teacher(folder: RunFolder, saved: dict[str, Any] | None, adapter: SurgeryAdapter, weights: str | Path | None,
              seed: int) -> tuple[nn.Module, dict[str, Any]]:
     """The model to distil; on --resume (``saved``: the run's teacher record) the one the run started from
@@ -169,6 +180,8 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     if data is not None and not Path(data).is_dir():
         raise FileNotFoundError(f"--data {data}: no such folder (expected images, or folders of images per scene)")
     extra = list(overrides) + (["data.source=folder", f"data.path={data}"] if data is not None else [])
+    if demo and mode != "resume":
+        extra = [*_teacher_size(backbone), *extra]  # the command line's own sizes still win
     cfg = _recipe(folder, mode, backbone, recipe, extra, demo)
     seed = cfg["distill"]["seed"]
     model, teacher = _teacher(folder, record.get("teacher"), adapter, weights, seed)

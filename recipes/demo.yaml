@@ -1,7 +1,8 @@
 # The embedded demonstration: the backbone's shipped trained teacher (a small twin trained on synthetic
 # scenes; backbones without one use a tiny random-weight configuration) distilled on synthetic scenes at
-# the teacher's resolution, in a few minutes on 2 CPU cores. The teachers are small, so their sequences
-# are short: routing is forced on (min_tokens 0) to show what it keeps, not to be faster.
+# the teacher's own resolution (the size below is for backbones without one), in a few minutes on 2 CPU
+# cores. The teachers are small, so their sequences are short: routing is forced on (min_tokens 0) to show
+# what it keeps, not to be faster.
 version: 1  # no backbone key: the demonstration runs with any --backbone
 surgery:
   router_hidden: 64

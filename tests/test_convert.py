@@ -196,3 +196,15 @@ def test_frames_of_different_sizes_in_a_scene_are_named_in_a_warning(tmp_path):
     Image.new("RGB", (40, 30)).save(tmp_path / "a" / "frame_003.png")
     with pytest.warns(UserWarning, match=r"scene 'a': its frames have 2 sizes \(28x28 and 40x30"):
         ImageSequences(tmp_path / "a", views=2)
+
+
+def test_the_demo_renders_at_its_trained_teachers_own_resolution(tmp_path, demo_run):
+    from primeify.recipe import load_recipe
+    from primeify.teachers import read_card, shipped_teacher_dir
+
+    data = read_card(shipped_teacher_dir("pi3"))["config"]["data"]
+    sized = [o for o in FAST if not o.startswith(("data.height", "data.width"))]
+    assert main(["convert", "--backbone", "pi3", "--out", str(tmp_path / "pi3"), *sized]) == 0
+    recipe = load_recipe(tmp_path / "pi3" / "recipe.yaml")["data"]
+    assert (recipe["height"], recipe["width"]) == (data["height"], data["width"])
+    assert load_recipe(demo_run / "recipe.yaml")["data"]["height"] == 28  # a size on the command line wins

@@ -76,7 +76,9 @@ _PHASE_STEPS = {"vggt": 2000, "pi3": 0}
 _PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
 # Poses are learnt late, after the local geometry (pi3-s's relative poses start to fall only after about 2000 steps):
 # 4000 full-loss steps left both teachers' poses still improving (AUC@30 at 8 views 0.150 and 0.258 at 4000 steps).
-_TRAIN_STEPS = {"vggt": 6000, "pi3": 7000}
+_TRAIN_STEPS = {"vggt": 6000, "pi3": 10000}
+# pi3-s sees 70 x 84 images (30 patches a frame, 48 at 84 x 112): 10000 steps take the hour that 7000 took at 84 x 112.
+_IMAGE_SIZE = {"vggt": (84, 112), "pi3": (70, 84)}
 # Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
 _PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
 
@@ -88,8 +90,8 @@ def _schema(backbone: str) -> dict[str, Any]:
         "backbone": Field(str, backbone, choices=tuple(TEACHER_NAMES)),
         "model": _MODEL[backbone],
         "data": {
-            "height": Field(int, 84, minimum=14),
-            "width": Field(int, 112, minimum=14),
+            "height": Field(int, _IMAGE_SIZE[backbone][0], minimum=14),
+            "width": Field(int, _IMAGE_SIZE[backbone][1], minimum=14),
             "min_views": Field(int, 2, minimum=2),
             "max_views": Field(int, 10, minimum=2),
             "pan_min": Field(float, 0.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)

@@ -126,13 +126,16 @@ def _global_points_error(local: Tensor, to_first: Tensor, scale: Tensor, target:
                          mask: Tensor) -> Tensor:
     """Mean relative error of every view's points carried into the first view's frame by the predicted poses.
 
+    A pose loss weighted by the scene: the local points are detached (they have their own loss; trained through
+    this term they bent to make up for wrong poses), so a rotation error counts by how far it moves each point.
+
     Args:
         local: (B, S, H, W, 3) predicted local points; to_first: (B, S, 4, 4) predicted inv(P_0) P_j;
         scale: (B,) the local points' least-squares scale; target: (B, S, H, W, 3) true points in the first
         camera's frame; depth: (B, S, H, W) true depth (the errors are relative to it); mask: (B, S, H, W).
     """
     rot, trans = to_first[..., :3, :3], to_first[..., :3, 3]  # (B, S, 3, 3), (B, S, 3)
-    first = torch.einsum("bsij,bshwj->bshwi", rot, local) + trans[:, :, None, None]  # (B, S, H, W, 3)
+    first = torch.einsum("bsij,bshwj->bshwi", rot, local.detach()) + trans[:, :, None, None]  # (B, S, H, W, 3)
     err = (first * scale[:, None, None, None, None] - target) / depth[..., None].clamp_min(1e-3)
     return _masked_mean(err.abs().sum(-1), mask)
 

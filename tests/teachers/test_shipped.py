@@ -9,6 +9,7 @@ from primeify.cli import main
 from primeify.teachers import evaluate_teacher, load_teacher, pretrained, shipped_teacher_dir
 
 BACKBONES = ["vggt", "pi3"]
+POSE_FLOOR_REACHED = {"pi3"}
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
@@ -19,10 +20,13 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     teacher, baseline = report["views"]["8"]["teacher"], report["views"]["8"]["baseline"]
     for key, value in card["accuracy"]["views"]["8"]["teacher"].items():  # deterministic: the card's own numbers
         assert teacher[key] == pytest.approx(value, abs=1e-4), key
-    # it does geometry, better than the trivial baselines on every metric (not yet at the floors the teachers are
-    # meant to reach, AbsRel <= 0.16 and AUC@30 >= 0.40: see the README's table)
+    # it does geometry, better than the trivial baselines on every metric ...
     assert teacher["abs_rel_seq"] <= 0.85 * baseline["abs_rel_seq"] and teacher["delta_seq"] >= 1.3 * baseline["delta_seq"]
     assert teacher["auc@30"] >= 0.05 and baseline["auc@30"] == 0.0 and teacher["cd"] <= 0.6 * baseline["cd"]
+    # ... and at the floors it reaches of those the teachers are meant to: AUC@30 >= 0.40 (pi3-s) and AbsRel at most
+    # a third of the baseline's (neither teacher yet: see the README's table)
+    if backbone in POSE_FLOOR_REACHED:
+        assert teacher["auc@30"] >= 0.40
     assert card["attention"]["selective_share"] > 0.1  # the router has heads to find
 
 
