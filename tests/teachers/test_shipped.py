@@ -18,8 +18,11 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     assert card["weights"]["bytes"] <= 25 * 2**20
     report = evaluate_teacher(get_adapter(backbone), model, card["config"]["data"], views=(8,))
     teacher, baseline = report["views"]["8"]["teacher"], report["views"]["8"]["baseline"]
-    for key, value in card["accuracy"]["views"]["8"]["teacher"].items():  # deterministic: the card's own numbers
-        assert teacher[key] == pytest.approx(value, abs=1e-4), key
+    # deterministic: the card's own numbers. Pose scores count view pairs within a threshold, and another CPU's
+    # kernels may move a pair's error across one: one pair of the scenes' (16 x 28) may flip
+    pair = 1 / (card["config"]["data"]["held_out_scenes"] * 28)
+    for key, value in card["accuracy"]["views"]["8"]["teacher"].items():
+        assert teacher[key] == pytest.approx(value, abs=1.01 * pair if key.endswith("@30") else 1e-4), key
     # it does geometry, better than the trivial baselines on every metric ...
     assert teacher["abs_rel_seq"] <= 0.85 * baseline["abs_rel_seq"] and teacher["delta_seq"] >= 1.3 * baseline["delta_seq"]
     assert teacher["auc@30"] >= 0.05 and baseline["auc@30"] == 0.0 and teacher["cd"] <= 0.6 * baseline["cd"]
