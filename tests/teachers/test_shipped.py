@@ -19,8 +19,8 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     report = evaluate_teacher(get_adapter(backbone), model, card["config"]["data"], views=(8,))
     teacher, baseline = report["views"]["8"]["teacher"], report["views"]["8"]["baseline"]
     # deterministic: the card's own numbers. Pose scores count view pairs within a threshold, and another CPU's
-    # kernels may move a pair's error across one: one pair of the scenes' (16 x 28) may flip
-    pair = 1 / (card["config"]["data"]["held_out_scenes"] * 28)
+    # kernels may move a pair's error across one: one pair of all the scenes' may flip
+    pair = 1 / (card["config"]["data"]["held_out_scenes"] * (8 * 7 // 2))  # 28 view pairs per 8-view scene
     for key, value in card["accuracy"]["views"]["8"]["teacher"].items():
         assert teacher[key] == pytest.approx(value, abs=1.01 * pair if key.endswith("@30") else 1e-4), key
     # it does geometry, better than the trivial baselines on every metric ...
