@@ -56,6 +56,7 @@ _LOSS = {
         "gradient": Field(float, 0.1, minimum=0.0),
         "conf_alpha": Field(float, 0.2, minimum=0.0),
         "log_depth": Field(bool, True),  # regress log depth: relative errors, as AbsRel counts them
+        "camera_pairs": Field(float, 0.0, minimum=0.0),  # the relative poses of all view pairs, as Pi3's camera loss
         **_MATCH,
     },
     "pi3": {

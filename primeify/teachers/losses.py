@@ -3,7 +3,8 @@
 VGGT (facebookresearch/vggt, ``training/loss.py``): the scene is expressed in the first camera's
 frame and scaled so that the mean distance of its points to that camera is 1. Camera loss: L1 on the
 pose encoding (translation, quaternion, field of view) of every refinement iteration, later ones
-weighted more (gamma 0.6). Depth and world points: confidence-weighted regression
+weighted more (gamma 0.6); optionally (``camera_pairs``, Pi3's form) also the relative poses of all ordered pairs of
+views from the last iteration, which is what the pose metrics score. Depth and world points: confidence-weighted regression
 ``c * |err| - alpha * log c`` plus the same weighting on the error's spatial gradient, at two scales
 (``log_depth``: the depth error in log depth, i.e. relative).
 
@@ -25,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..evaluate.poses import extri_intri_to_pose_encoding, to_homogeneous
+from ..evaluate.poses import extri_intri_to_pose_encoding, quat_to_mat, to_homogeneous
 
 __all__ = ["normalise_scene", "conf_regression", "vggt_loss", "pi3_loss"]
 
@@ -95,6 +96,26 @@ def _camera_terms(pose_enc_list: list[Tensor], target: Tensor, gamma: float = 0.
     return total
 
 
+def _relative(c2w: Tensor) -> Tensor:
+    """Relative poses inv(P_i) P_j of all pairs: (B, S, 4, 4) -> (B, S, S, 4, 4)."""
+    return torch.linalg.inv(c2w)[:, :, None] @ c2w[:, None, :]
+
+
+def _pair_errors(rel_pred: Tensor, rel_gt: Tensor, t_scale: Tensor | float = 1.0) -> Tensor:
+    """Relative poses (B, S, S, 4, 4) compared: mean |rotation entry error| + smooth L1 of the translations (the
+    predicted ones times ``t_scale``)."""
+    rotation = (rel_pred[..., :3, :3] - rel_gt[..., :3, :3]).abs().mean()
+    return rotation + F.smooth_l1_loss(rel_pred[..., :3, 3] * t_scale, rel_gt[..., :3, 3], beta=0.1)
+
+
+def _vggt_pairs(pose_enc: Tensor, extrinsics: Tensor) -> Tensor:
+    """`_pair_errors` of the cameras that a pose encoding (B, S, 9) gives against ``extrinsics`` (B, S, 3, 4)
+    (both world-to-camera, in the normalised scene: translations at the same scale, no alignment)."""
+    w2c = torch.cat([quat_to_mat(pose_enc[..., 3:7]), pose_enc[..., :3, None]], dim=-1)  # (B, S, 3, 4)
+    c2w_pred, c2w_gt = (torch.linalg.inv(to_homogeneous(e)) for e in (w2c, extrinsics))  # (B, S, 4, 4)
+    return _pair_errors(_relative(c2w_pred), _relative(c2w_gt))
+
+
 def vggt_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dict[str, float]) -> dict[str, Tensor]:
     """Loss terms of the VGGT teacher (``total`` is their weighted sum)."""
     gt = normalise_scene(batch)
@@ -113,13 +134,10 @@ def vggt_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dic
         "points": conf_regression(outputs["world_points"].float(), gt["points"], outputs["world_points_conf"].float(),
                                   valid, weights["conf_alpha"], weights["gradient"]),
     }
+    if weights.get("camera_pairs"):
+        terms["camera_pairs"] = _vggt_pairs(poses[-1].float(), gt["extrinsics"])
     terms["total"] = cast(Tensor, sum(weights[k] * v for k, v in terms.items()))
     return terms
-
-
-def _relative(c2w: Tensor) -> Tensor:
-    """Relative poses inv(P_i) P_j of all pairs: (B, S, 4, 4) -> (B, S, S, 4, 4)."""
-    return torch.linalg.inv(c2w)[:, :, None] @ c2w[:, None, :]
 
 
 def _global_points_error(local: Tensor, to_first: Tensor, scale: Tensor, target: Tensor, depth: Tensor,
@@ -164,10 +182,8 @@ def pi3_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dict
 
     c2w_gt = torch.linalg.inv(to_homogeneous(gt["extrinsics"]))  # (B, S, 4, 4)
     rel_pred, rel_gt = _relative(outputs["camera_poses"].float()), _relative(c2w_gt)
-    rotation = (rel_pred[..., :3, :3] - rel_gt[..., :3, :3]).abs().mean()
     t_scale = scale.clamp(0.1, 10.0)[:, None, None, None]
-    translation = F.smooth_l1_loss(rel_pred[..., :3, 3] * t_scale, rel_gt[..., :3, 3], beta=0.1)
-    terms = {"camera": rotation + translation, "points": points + 0.1 * drift, "conf": conf}
+    terms = {"camera": _pair_errors(rel_pred, rel_gt, t_scale), "points": points + 0.1 * drift, "conf": conf}
     if weights.get("global_points"):
         terms["global_points"] = _global_points_error(pred, rel_pred[:, 0], scale, gt["points"], target[..., 2], m)
     terms["total"] = sum(weights[k] * v for k, v in terms.items())

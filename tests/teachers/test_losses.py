@@ -7,7 +7,7 @@ import torch
 from torch.testing import assert_close
 
 from primeify.data.synthetic import SyntheticScenes
-from primeify.evaluate.poses import extri_intri_to_pose_encoding, to_homogeneous
+from primeify.evaluate.poses import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri, to_homogeneous
 from primeify.teachers.losses import normalise_scene, pi3_loss, vggt_loss
 
 VGGT_WEIGHTS = {"camera": 1.0, "depth": 1.0, "points": 1.0, "gradient": 1.0, "conf_alpha": 0.2, "log_depth": False}
@@ -121,3 +121,39 @@ def test_pi3_global_points_are_blind_to_the_frame_and_count_a_wrong_pose_at_ever
         per_pixel[1] = 0.1 / gt["depth"][b, 1].clamp_min(1e-3)
         expected.append(per_pixel[valid].mean())
     assert_close(got, torch.stack(expected).mean(), atol=1e-5, rtol=1e-4)
+
+
+def _smooth_l1(x, beta=0.1):
+    x = x.abs()
+    return torch.where(x < beta, 0.5 * x * x / beta, x - 0.5 * beta)
+
+
+def test_vggt_camera_pairs_score_every_ordered_pair_of_views(batch):
+    gt = normalise_scene(batch)
+    out = _perfect_vggt(batch, gt)
+    weights = {**VGGT_WEIGHTS, "camera_pairs": 1.0}
+    assert vggt_loss(out, batch, weights)["camera_pairs"].item() == pytest.approx(0.0, abs=1e-5)
+    assert "camera_pairs" not in vggt_loss(out, batch, VGGT_WEIGHTS)  # off: not computed, not logged
+    pose = out["pose_enc"].clone()
+    half = torch.tensor(0.1)  # view 1 turned by 0.2 rad about its y axis, its translation 0.3 off in x
+    turn = torch.tensor([0.0, half.sin(), 0.0, half.cos()])
+    x, y, z, w = pose[:, 1, 3:7].unbind(-1)
+    pose[:, 1, 3:7] = torch.stack([turn[3] * x + turn[1] * z, turn[3] * y + turn[1] * w,
+                                   turn[3] * z - turn[1] * x, turn[3] * w - turn[1] * y], dim=-1)  # turn * q
+    pose[:, 1, 0] += 0.3
+    got = vggt_loss(dict(out, **{"pose_enc_list.3": pose}), batch, weights)["camera_pairs"]
+    # brute force in float64, pair by pair: world-to-camera matrices from the encodings, relative = w2c_i c2w_j
+    def w2c(enc):
+        ext, _ = pose_encoding_to_extri_intri(enc.double(), (28, 42))
+        return to_homogeneous(ext)
+
+    pred, true = w2c(pose), to_homogeneous(gt["extrinsics"].double())
+    rot, trans = [], []
+    for b in range(2):
+        for i in range(3):
+            for j in range(3):
+                p, t = pred[b, i] @ torch.linalg.inv(pred[b, j]), true[b, i] @ torch.linalg.inv(true[b, j])
+                rot.append((p[:3, :3] - t[:3, :3]).abs().mean())
+                trans.append(_smooth_l1(p[:3, 3] - t[:3, 3]).mean())
+    assert got.item() > 0.01
+    assert_close(got.double(), torch.stack(rot).mean() + torch.stack(trans).mean(), atol=1e-5, rtol=1e-4)
