@@ -77,7 +77,10 @@ def test_two_gloo_processes_give_the_weights_of_one(reference, tmp_path):
     train(tmp_path / "two", "train.steps=24", launcher=launcher)
     card = (tmp_path / "two" / "card.json").read_text()
     assert '"processes": 2' in card  # really one run on two processes
-    assert_same(final_weights(tmp_path / "two", 24), final_weights(reference[0], 24), atol=1e-5)
+    # the same up to the order of float sums: the gloo mean and the one process's sum round differently, and Adam
+    # carries that on (2.3e-5 at most after 24 steps on an AMD EPYC, on weights of 0.13); a process that trained on
+    # other samples would move its weights by about lr = 1e-3 a step
+    assert_same(final_weights(tmp_path / "two", 24), final_weights(reference[0], 24), atol=1e-4)
 
 
 def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
