@@ -7,7 +7,13 @@ import torch
 from torch.testing import assert_close
 
 from primeify.data.synthetic import SyntheticScenes
-from primeify.evaluate.poses import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri, to_homogeneous
+from primeify.evaluate.poses import (
+    extri_intri_to_pose_encoding,
+    mat_to_quat,
+    pose_encoding_to_extri_intri,
+    quat_to_mat,
+    to_homogeneous,
+)
 from primeify.teachers.losses import normalise_scene, pi3_loss, vggt_loss
 
 VGGT_WEIGHTS = {"camera": 1.0, "depth": 1.0, "points": 1.0, "gradient": 1.0, "conf_alpha": 0.2, "log_depth": False}
@@ -135,11 +141,9 @@ def test_vggt_camera_pairs_score_every_ordered_pair_of_views(batch):
     assert vggt_loss(out, batch, weights)["camera_pairs"].item() == pytest.approx(0.0, abs=1e-5)
     assert "camera_pairs" not in vggt_loss(out, batch, VGGT_WEIGHTS)  # off: not computed, not logged
     pose = out["pose_enc"].clone()
-    half = torch.tensor(0.1)  # view 1 turned by 0.2 rad about its y axis, its translation 0.3 off in x
-    turn = torch.tensor([0.0, half.sin(), 0.0, half.cos()])
-    x, y, z, w = pose[:, 1, 3:7].unbind(-1)
-    pose[:, 1, 3:7] = torch.stack([turn[3] * x + turn[1] * z, turn[3] * y + turn[1] * w,
-                                   turn[3] * z - turn[1] * x, turn[3] * w - turn[1] * y], dim=-1)  # turn * q
+    angle = torch.tensor(0.2)  # view 1 turned by 0.2 rad about its y axis, its translation 0.3 off in x
+    turn = torch.tensor([[angle.cos(), 0, angle.sin()], [0, 1, 0], [-angle.sin(), 0, angle.cos()]])
+    pose[:, 1, 3:7] = mat_to_quat(turn @ quat_to_mat(pose[:, 1, 3:7]))
     pose[:, 1, 0] += 0.3
     got = vggt_loss(dict(out, **{"pose_enc_list.3": pose}), batch, weights)["camera_pairs"]
     # brute force in float64, pair by pair: world-to-camera matrices from the encodings, relative = w2c_i c2w_j
