@@ -27,9 +27,10 @@ __all__ = ["RunFolder", "flatten", "changed_keys", "refuse_changes", "MAY_CHANGE
 
 REPLACED = ".replaced"
 RUN_RECORD = "run.json"
-# Keys that only say how often to log and checkpoint: a resumed run trains the same with any value.
+# Keys that only say how often to log, checkpoint and score: a resumed run trains the same with any value.
 MAY_CHANGE_ON_RESUME = ("distill.log_every", "distill.checkpoint_every", "distill.keep_checkpoints",
-                        "train.log_every", "train.checkpoint_every", "train.keep_checkpoints")
+                        "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
+                        "train.eval_every", "train.eval_views", "train.eval_scenes")
 
 
 def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -113,6 +113,11 @@ def _schema(backbone: str) -> dict[str, Any]:
             "checkpoint_every": Field(int, 100, minimum=1),
             "keep_checkpoints": Field(int, 2, minimum=1),
             "log_every": Field(int, 10, minimum=1),
+            # held-out scores every ``eval_every`` steps into ``train/held_out.jsonl`` (0: none); the weights are those
+            # of a run without them
+            "eval_every": Field(int, 0, minimum=0),
+            "eval_views": Field(int, 8, minimum=2),
+            "eval_scenes": Field(int, 8, minimum=1),
         },
         # Camera loss alone for the first ``steps`` steps, on fewer views and at its own schedule, then ``train``'s
         # steps with every loss and a fresh optimizer: from scratch the dense losses are learnt first and the poses

@@ -11,7 +11,8 @@ its own warm-up and cosine; at step P the optimizer starts afresh and every loss
 ``loss.match_heads`` heads of every global layer are also trained towards the true correspondences
 (`primeify.teachers.matching`).
 Checkpoints (weights, optimizer, scheduler, RNG) are the
-distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step.
+distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step, and with
+``train.eval_every`` > 0 ``held_out.jsonl`` the held-out scores (`evaluate_teacher`) every that many steps.
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ class TeacherTrainer:
         self.loss_fn = _LOSSES[cfg["backbone"]]
         self.adapter = cast(Adapter, get_adapter(cfg["backbone"]))  # a teacher's backbone (vggt, pi3) is built in
         self.log_file = self.out_dir / "log.jsonl"
+        self.held_out_file = self.out_dir / "held_out.jsonl"
 
     def _taps(self) -> AttentionTaps | None:
         """Hooks on the global attention layers for the correspondence loss (None without one)."""
@@ -114,6 +116,19 @@ class TeacherTrainer:
             return ratio * first(step) if step < phase["steps"] else rest(step - phase["steps"])
 
         return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+    def _score_held_out(self, step: int) -> None:
+        """One line of ``held_out.jsonl``: the current weights on ``train.eval_scenes`` held-out scenes of
+        ``train.eval_views`` views. The RNG is restored afterwards, so the run trains the weights it would without."""
+        from .evaluate import evaluate_teacher
+
+        t = self.cfg["train"]
+        with torch.random.fork_rng(devices=[]):
+            report = evaluate_teacher(self.adapter, self.raw_model, self.cfg["data"], (t["eval_views"],),
+                                      t["eval_scenes"], device=str(self.accelerator.device))
+        self.raw_model.train()
+        append_jsonl(self.held_out_file, {"step": step, "views": t["eval_views"], "scenes": t["eval_scenes"],
+                                          **report["views"][str(t["eval_views"])]["teacher"]})
 
     def fit(self, resume: bool = False, on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
         """Train to `total_steps` (from the latest checkpoint when ``resume``); returns a summary."""
@@ -140,6 +155,7 @@ class TeacherTrainer:
             start, history, seconds, skipped = state["step"], state["history"], state["seconds"], state["skipped"]
             if acc.is_main_process:
                 truncate_jsonl(self.log_file, "step", start)
+                truncate_jsonl(self.held_out_file, "step", start)
         model = acc.prepare(self.raw_model)
         model.train()
         began = time.perf_counter() - seconds
@@ -185,6 +201,8 @@ class TeacherTrainer:
                 append_jsonl(self.log_file, {"step": step + 1, "views": batch["images"].shape[1],
                                              "lr": schedule.get_last_lr()[0], "time": time.perf_counter() - began,
                                              **record})
+            if t["eval_every"] and (step + 1) % t["eval_every"] == 0 and acc.is_main_process:
+                self._score_held_out(step + 1)  # before the checkpoint: a resume from it never scores a step twice
             if (step + 1) % t["checkpoint_every"] == 0 or step + 1 == steps:
                 state = {"step": step + 1, "history": history, "seconds": time.perf_counter() - began,
                          "skipped": skipped, "scheduler": schedule.state_dict()}

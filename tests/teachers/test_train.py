@@ -13,7 +13,10 @@ import pytest
 from safetensors.torch import load_file
 from torch.testing import assert_close
 
+from primeify.adapters import get_adapter
 from primeify.cli import main
+from primeify.teachers import evaluate_teacher
+from primeify.teachers.config import build_model, load_teacher_config
 
 TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
         "data.min_views=2", "data.max_views=3", "data.held_out_scenes=1", "train.warmup_steps=2",
@@ -83,12 +86,25 @@ def test_two_gloo_processes_give_the_weights_of_one(reference, tmp_path):
     assert_same(final_weights(tmp_path / "two", 24), final_weights(reference[0], 24), atol=1e-4)
 
 
+def test_held_out_scores_during_training_are_the_checkpoints_and_change_no_weight(reference, tmp_path):
+    out = tmp_path / "scored"
+    train(out, "train.steps=24", "train.eval_every=12", "train.eval_views=2", "train.eval_scenes=1")
+    assert_same(final_weights(out, 24), final_weights(reference[0], 24))  # the RNG is restored after each
+    rows = [json.loads(line) for line in (out / "train" / "held_out.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["views"], r["scenes"]) for r in rows] == [(12, 2, 1), (24, 2, 1)]
+    cfg = load_teacher_config(out / "teacher.yaml")
+    model = build_model(cfg)
+    model.load_state_dict(final_weights(out, 24))
+    scores = evaluate_teacher(get_adapter("vggt"), model, cfg["data"], (2,), 1)["views"]["2"]["teacher"]
+    assert rows[1] == pytest.approx({"step": 24, "views": 2, "scenes": 1, **scores}, rel=1e-6)
+
+
 def test_resume_refuses_an_override_that_changes_the_run(reference, capsys):
     out = reference[0]
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", "train.lr=0.1"]) == 2
     err = capsys.readouterr().err
     assert "train.lr (run: 0.001, given: 0.1)" in err and "keeps what it was started with" in err
-    same = ["train.lr=1e-3", "train.steps=24"]  # the saved values, however written, are no change
+    same = ["train.lr=1e-3", "train.steps=24", "train.eval_every=5"]  # the saved values, however written, and scoring
     assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), "--resume", *same]) == 0
 
 
