@@ -310,9 +310,9 @@ def test_merging_half_the_eligible_tokens_keeps_the_trained_teachers_depth_and_c
     primeify.merge_tokens(model, 0.5)
     merged = adapter.geometry(run("vggt", model, x), 84, 112)
     assert {row["effective_ratio"] for row in primeify.merging_report(model)} == {0.5}
-    # measured on the shipped vggt-s: depth 0.047 relative error, relative camera rotations 2.6 degrees (424 tokens ->
-    # 256), where the teacher is 11.2 degrees from the truth on these scenes (its poses read across views: merging
-    # moves them)
+    # measured on the shipped vggt-s: depth 0.138 relative error (over every pixel, the sky's included: 0.021 AbsRel
+    # on valid pixels in `primeify eval --merge 0.5`), relative camera rotations 2.0 degrees (424 tokens -> 256),
+    # where the teacher is 13.5 degrees from the truth on these scenes (its poses read across views: merging moves them)
     assert relative_error(merged["depth"], ref["depth"]) < 0.15
     assert relative_rotation_error(merged["extrinsics"], ref["extrinsics"]) < 5.0
 

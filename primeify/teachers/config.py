@@ -29,9 +29,9 @@ _MODEL = {
         "embed_dim": Field(int, 192, minimum=8),
         "num_heads": Field(int, 6, minimum=1),
         "depth": Field(int, 6, minimum=1),  # frame/global block pairs
-        "camera_trunk_depth": Field(int, 1, minimum=1),
+        "camera_trunk_depth": Field(int, 3, minimum=1),
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
-        "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
+        "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
     },
     "pi3": {
         "embed_dim": Field(int, 192, minimum=8),

@@ -10,7 +10,7 @@ a patchifying convolution over the rest of the patch. Same input and output as `
 ``pos_embed=True`` adds a fixed 2D sine-cosine embedding of each token's grid position (MAE's). DINOv2
 adds a learned absolute embedding at this point, and without one a token's value does not say where
 it is: RoPE only biases which tokens attend to which, so global attention can match a patch across
-views but its output does not say how far the patch moved (the shipped teachers train without it;
+views but its output does not say how far the patch moved (vggt-s trains with it, pi3-s without;
 the README's "Trained teachers" says what it changed). A fixed embedding works at any grid size
 without interpolation.
 """
