@@ -9,6 +9,7 @@ one completes).
 from __future__ import annotations
 
 import json
+import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -20,7 +21,7 @@ from ..runs import RunFolder, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 
-__all__ = ["train_teacher", "describe_run", "finish_teacher", "format_card", "EVAL_VIEWS"]
+__all__ = ["train_teacher", "describe_run", "describe_machine", "finish_teacher", "format_card", "EVAL_VIEWS"]
 
 CONFIG_NAME = "teacher.yaml"
 RUN_FILES = (CONFIG_NAME, "train", WEIGHTS_NAME, CARD_NAME)
@@ -41,6 +42,25 @@ def describe_run(cfg: dict[str, Any]) -> str:
     default = flatten(teacher_config(cfg["backbone"]))
     overrides = [f"{k}={v}" for k, v in flatten(cfg).items() if default.get(k) != v]
     return " ".join(["primeify teacher train --backbone", cfg["backbone"], "--out DIR", *overrides])
+
+
+def describe_machine(device: str | torch.device = "cpu") -> dict[str, Any]:
+    """What a wall time was measured on: the processor (or GPU), its native bfloat16, torch's CPU threads.
+
+    The same command can take twice as long on another 2-core machine; a card's ``seconds`` means little without it.
+    """
+    from ..bench.dtype import cpu_bf16_support
+
+    cpu = platform.processor() or platform.machine()
+    try:  # Linux names the model in /proc/cpuinfo; platform.processor() often says only "x86_64"
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    machine: dict[str, Any] = {"cpu": cpu, "cpu_bf16": cpu_bf16_support(), "threads": torch.get_num_threads()}
+    if torch.device(device).type == "cuda":
+        machine["gpu"] = torch.cuda.get_device_name(device)
+    return machine
 
 
 def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = (), resume: bool = False,
@@ -65,7 +85,9 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
         summary = trainer.fit(resume=mode == "resume" and folder.checkpoint() is not None)
         if not trainer.accelerator.is_main_process:
             return None
-        training = {"command": describe_run(cfg), "seed": cfg["train"]["seed"], **summary}
+        # the machine of the run's last segment (a resumed run may have begun on another one)
+        training = {"command": describe_run(cfg), "seed": cfg["train"]["seed"], **summary,
+                    "machine": describe_machine(trainer.accelerator.device)}
         card = finish_teacher(model, cfg, folder.out, training, log=log)
     except BaseException:
         if processes.is_main_process:
@@ -109,8 +131,10 @@ def format_card(card: dict[str, Any]) -> str:
              + ", ".join(f"{k} {v}" for k, v in m.items()) + f"; {card['weights']['parameters'] / 1e6:.2f} M parameters, "
              f"{card['weights']['dtype']} weights, sha256 {card['weights']['sha256'][:12]}..."]
     if t:
+        where = t.get("machine")
+        on = f" ({where.get('gpu') or where['cpu']}, {where['threads']} threads)" if where else ""
         lines.append(f"trained: {t.get('command')} ({t.get('steps')} steps, {t.get('seconds', 0) / 60:.1f} min on "
-                     f"{t.get('processes', 1)} process(es), final losses "
+                     f"{t.get('processes', 1)} process(es){on}, final losses "
                      + ", ".join(f"{k} {v:.3f}" for k, v in t.get("final_losses", {}).items()) + ")")
     if "accuracy" in card:
         lines += ["", format_teacher_table(card["accuracy"])]

@@ -17,6 +17,7 @@ from primeify.adapters import get_adapter
 from primeify.cli import main
 from primeify.teachers import evaluate_teacher
 from primeify.teachers.config import build_model, load_teacher_config
+from primeify.teachers.run import describe_machine
 
 TINY = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28",
         "data.min_views=2", "data.max_views=3", "data.held_out_scenes=1", "train.warmup_steps=2",
@@ -54,6 +55,9 @@ def test_a_run_writes_weights_card_config_and_log(reference):
     assert "teacher written to" in result.stdout and "held-out synthetic scenes" in result.stdout
     lines = (out / "train" / "log.jsonl").read_text().splitlines()
     assert len(lines) == 24
+    machine = json.loads((out / "card.json").read_text())["training"]["machine"]
+    assert machine == describe_machine("cpu") and machine["cpu"] and machine["threads"] >= 1  # what its wall time means
+    assert f"({machine['cpu']}, {machine['threads']} threads)" in result.stdout
 
 
 def test_resume_after_sigkill_gives_the_same_weights_and_logs_each_step_once(reference, tmp_path):
