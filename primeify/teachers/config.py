@@ -50,6 +50,7 @@ _MATCH = {"match": Field(float, 0.0, minimum=0.0), "match_heads": Field(int, 1, 
 _LOSS = {
     "vggt": {
         "camera": Field(float, 1.0, minimum=0.0),
+        "camera_rotation": Field(float, 1.0, minimum=0.0),  # the quaternion's weight inside the camera loss
         "depth": Field(float, 1.0, minimum=0.0),
         "points": Field(float, 1.0, minimum=0.0),  # world points (the point head)
         # the gradient-matching term is L1: at 1.0 it pulled the linear dense heads to flat depth maps

@@ -3,7 +3,8 @@
 VGGT (facebookresearch/vggt, ``training/loss.py``): the scene is expressed in the first camera's
 frame and scaled so that the mean distance of its points to that camera is 1. Camera loss: L1 on the
 pose encoding (translation, quaternion, field of view) of every refinement iteration, later ones
-weighted more (gamma 0.6); optionally (``camera_pairs``, Pi3's form) also the relative poses of all ordered pairs of
+weighted more (gamma 0.6), the quaternion's term weighted by ``camera_rotation`` (upstream's
+``weight_rot``); optionally (``camera_pairs``, Pi3's form) also the relative poses of all ordered pairs of
 views from the last iteration, which is what the pose metrics score. Depth and world points: confidence-weighted regression
 ``c * |err| - alpha * log c`` plus the same weighting on the error's spatial gradient, at two scales
 (``log_depth``: the depth error in log depth, i.e. relative).
@@ -87,12 +88,13 @@ def conf_regression(pred: Tensor, target: Tensor, conf: Tensor, valid: Tensor, a
     return reg + gradient * _gradient_error(err, m, conf)
 
 
-def _camera_terms(pose_enc_list: list[Tensor], target: Tensor, gamma: float = 0.6) -> Tensor:
-    """L1 on translation, quaternion and 0.5 x field of view, over the refinement iterations."""
+def _camera_terms(pose_enc_list: list[Tensor], target: Tensor, gamma: float = 0.6, rotation: float = 1.0) -> Tensor:
+    """L1 on translation, ``rotation`` x quaternion and 0.5 x field of view, over the refinement iterations."""
     n, total = len(pose_enc_list), target.new_zeros(())
     for i, pred in enumerate(pose_enc_list):
         e = (pred.float() - target).abs()  # (B, S, 9)
-        total = total + gamma ** (n - 1 - i) * (e[..., :3].mean() + e[..., 3:7].mean() + 0.5 * e[..., 7:].mean())
+        total = total + gamma ** (n - 1 - i) * (e[..., :3].mean() + rotation * e[..., 3:7].mean()
+                                                + 0.5 * e[..., 7:].mean())
     return total
 
 
@@ -128,7 +130,7 @@ def vggt_loss(outputs: dict[str, Tensor], batch: dict[str, Tensor], weights: dic
     if weights["log_depth"]:
         depth, depth_gt = depth.clamp_min(1e-6).log(), depth_gt.clamp_min(1e-6).log()
     terms = {
-        "camera": _camera_terms(poses, target),
+        "camera": _camera_terms(poses, target, rotation=weights.get("camera_rotation", 1.0)),
         "depth": conf_regression(depth, depth_gt, outputs["depth_conf"].float(), valid,
                                  weights["conf_alpha"], weights["gradient"]),
         "points": conf_regression(outputs["world_points"].float(), gt["points"], outputs["world_points_conf"].float(),

@@ -161,3 +161,26 @@ def test_vggt_camera_pairs_score_every_ordered_pair_of_views(batch):
                 trans.append(_smooth_l1(p[:3, 3] - t[:3, 3]).mean())
     assert got.item() > 0.01
     assert_close(got.double(), torch.stack(rot).mean() + torch.stack(trans).mean(), atol=1e-5, rtol=1e-4)
+
+
+def test_vggt_camera_rotation_weighs_the_quaternion_term_alone(batch):
+    gt = normalise_scene(batch)
+    out = _perfect_vggt(batch, gt)
+    turned = out["pose_enc"].clone()
+    turn = quat_to_mat(torch.tensor([0.0, math.sin(0.1), 0.0, math.cos(0.1)]))  # 11.5 degrees about y
+    turned[:, 1, 3:7] = mat_to_quat(quat_to_mat(turned[:, 1, 3:7]) @ turn)
+    shifted = turned.clone()
+    shifted[:, 2, 0] += 0.3  # and view 2's translation 0.3 off in x
+    gammas = sum(0.6 ** k for k in range(4))  # every refinement iteration carries the same error
+
+    def camera(pose, rotation):
+        weights = {**VGGT_WEIGHTS, "camera_rotation": rotation}
+        return vggt_loss(dict(out, **{f"pose_enc_list.{i}": pose for i in range(4)}), batch, weights)["camera"].item()
+
+    quaternion = (turned[..., 3:7] - out["pose_enc"][..., 3:7]).abs().mean().item()  # over (B, S, 4)
+    translation = 0.3 * 2 / (2 * 3 * 3)  # 0.3 in one of the (B, S, 3) entries of each sample
+    for rotation in (0.0, 1.0, 5.0):
+        assert camera(turned, rotation) == pytest.approx(gammas * rotation * quaternion, rel=1e-4, abs=1e-6)
+        assert camera(shifted, rotation) == pytest.approx(gammas * (rotation * quaternion + translation), rel=1e-4)
+    assert camera(turned, 1.0) == pytest.approx(vggt_loss(dict(out, **{f"pose_enc_list.{i}": turned for i in range(4)}),
+                                                          batch, VGGT_WEIGHTS)["camera"].item())  # 1: the default
