@@ -51,13 +51,14 @@ def describe_machine(device: str | torch.device = "cpu") -> dict[str, Any]:
     """
     from ..bench.dtype import cpu_bf16_support
 
-    cpu = platform.processor() or platform.machine()
-    try:  # Linux names the model in /proc/cpuinfo; platform.processor() often says only "x86_64"
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    machine: dict[str, Any] = {"cpu": cpu, "cpu_bf16": cpu_bf16_support(), "threads": torch.get_num_threads()}
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:  # not Linux
+        cpuinfo = ""
+    # Linux names the model in /proc/cpuinfo; platform.processor() often says only "x86_64"
+    names = [line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")]
+    cpu = names[0] if names else platform.processor() or platform.machine()
+    machine: dict[str, Any] = {"cpu": cpu, "cpu_bf16": cpu_bf16_support(cpuinfo), "threads": torch.get_num_threads()}
     if torch.device(device).type == "cuda":
         machine["gpu"] = torch.cuda.get_device_name(device)
     return machine
