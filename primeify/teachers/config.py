@@ -32,6 +32,7 @@ _MODEL = {
         "camera_trunk_depth": Field(int, 3, minimum=1),
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
         "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
+        "dense_refine": Field(int, 0, minimum=0),  # channels per pixel into primeify.twins.refine (0: linear heads)
     },
     "pi3": {
         "embed_dim": Field(int, 192, minimum=8),
@@ -41,6 +42,7 @@ _MODEL = {
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
         "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),
+        "dense_refine": Field(int, 0, minimum=0),
     },
 }
 
@@ -205,7 +207,8 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
 
         vggt = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
                     num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
-                    camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"])
+                    camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"],
+                    dense_refine=m["dense_refine"])
         vggt.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
         model: nn.Module = vggt
     else:
@@ -213,5 +216,5 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
 
         model = Pi3(embed_dim=m["embed_dim"], num_heads=m["num_heads"], dec_depth=2 * m["depth"],
                     enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"],
-                    patch_embed=m["patch_embed"])
+                    patch_embed=m["patch_embed"], dense_refine=m["dense_refine"])
     return model.eval()

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
+from .refine import PixelRefine
 from .stem import ConvStem
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -248,19 +249,27 @@ class TransformerDecoder(nn.Module):
 
 
 class LinearPts3d(nn.Module):
-    """Per-patch linear map to ``output_dim * patch**2`` values, pixel-shuffled to (B, H, W, output_dim)."""
+    """Per-patch linear map to ``output_dim * patch**2`` values, pixel-shuffled to (B, H, W, output_dim).
 
-    def __init__(self, patch_size: int, dec_embed_dim: int, output_dim: int = 3) -> None:
+    ``refine`` > 0 (not upstream's): the map gives that many channels per pixel to a `PixelRefine` over ``images``."""
+
+    def __init__(self, patch_size: int, dec_embed_dim: int, output_dim: int = 3, refine: int = 0) -> None:
         super().__init__()
         self.patch_size = patch_size
-        self.proj = nn.Linear(dec_embed_dim, output_dim * patch_size ** 2)
+        self.proj = nn.Linear(dec_embed_dim, (refine or output_dim) * patch_size ** 2)
+        self.refine = PixelRefine(refine, output_dim) if refine else None
 
-    def forward(self, decout: list, img_shape: tuple[int, int]) -> Tensor:
+    def forward(self, decout: list, img_shape: tuple[int, int], images: Tensor | None = None) -> Tensor:
         H, W = img_shape
         tokens = decout[-1]
         feat = self.proj(tokens).transpose(-1, -2).reshape(tokens.shape[0], -1, H // self.patch_size,
-                                                           W // self.patch_size)
-        return F.pixel_shuffle(feat, self.patch_size).permute(0, 2, 3, 1)
+                                                           W // self.patch_size)  # (B*N, C*p*p, h, w)
+        feat = F.pixel_shuffle(feat, self.patch_size)  # (B*N, C, H, W)
+        if self.refine is not None:
+            if images is None:
+                raise ValueError("a refined LinearPts3d needs the images it refines over")
+            feat = self.refine(feat, images)
+        return feat.permute(0, 2, 3, 1)  # (B*N, H, W, C)
 
 
 class CameraHead(nn.Module):
@@ -295,7 +304,7 @@ class Pi3(nn.Module):
     def __init__(self, pos_type: str = "rope100", decoder_size: str = "large", *, embed_dim: int = 1024,
                  num_heads: int = 16, dec_depth: int = 36, enc_depth: int = 24, head_depth: int = 5,
                  head_dim: int = 1024, head_heads: int = 16, num_register_tokens: int = 5,
-                 patch_embed: str = "conv") -> None:
+                 patch_embed: str = "conv", dense_refine: int = 0) -> None:
         super().__init__()
         if decoder_size != "large" or not pos_type.startswith("rope"):
             raise NotImplementedError("like upstream, only decoder_size='large' with 'ropeF' positions is supported")
@@ -312,9 +321,9 @@ class Pi3(nn.Module):
         self.patch_start_idx = num_register_tokens
         self.register_token = nn.Parameter(torch.randn(1, 1, num_register_tokens, embed_dim) * 1e-6)
         self.point_decoder = TransformerDecoder(2 * embed_dim, head_dim, head_dim, head_depth, head_heads, self.rope)
-        self.point_head = LinearPts3d(14, head_dim, 3)
+        self.point_head = LinearPts3d(14, head_dim, 3, refine=dense_refine)
         self.conf_decoder = TransformerDecoder(2 * embed_dim, head_dim, head_dim, head_depth, head_heads, self.rope)
-        self.conf_head = LinearPts3d(14, head_dim, 1)
+        self.conf_head = LinearPts3d(14, head_dim, 1, refine=dense_refine)
         cam_dim = max(head_dim // 2, 8)
         self.camera_decoder = TransformerDecoder(2 * embed_dim, cam_dim, head_dim, head_depth, head_heads, self.rope)
         self.camera_head = CameraHead(cam_dim)
@@ -350,11 +359,12 @@ class Pi3(nn.Module):
         point_hidden = self.point_decoder(hidden, xpos=pos).float()
         conf_hidden = self.conf_decoder(hidden, xpos=pos).float()
         camera_hidden = self.camera_decoder(hidden, xpos=pos).float()
-        ret = self.point_head([point_hidden[:, s:]], (H, W)).reshape(B, N, H, W, -1)
+        flat = imgs.reshape(B * N, C, H, W)
+        ret = self.point_head([point_hidden[:, s:]], (H, W), images=flat).reshape(B, N, H, W, -1)
         xy, z = ret.split([2, 1], dim=-1)
         z = torch.exp(z)
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = self.conf_head([conf_hidden[:, s:]], (H, W)).reshape(B, N, H, W, -1)
+        conf = self.conf_head([conf_hidden[:, s:]], (H, W), images=flat).reshape(B, N, H, W, -1)
         camera_poses = self.camera_head(camera_hidden[:, s:], patch_h, patch_w).reshape(B, N, 4, 4)
         homog = torch.cat([local_points, torch.ones_like(local_points[..., :1])], dim=-1)
         points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homog)[..., :3]

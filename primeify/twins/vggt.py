@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from .refine import PixelRefine
 from .stem import ConvStem
 
 _RESNET_MEAN = (0.485, 0.456, 0.406)
@@ -364,13 +365,15 @@ class DPTHead(nn.Module):
     """Simplified dense head: LayerNorm + Linear per chosen layer, summed, then a per-patch pixel decoder."""
 
     def __init__(self, dim_in: int, patch_size: int = 14, output_dim: int = 4, activation: str = "inv_log",
-                 intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23), features: int = 64) -> None:
+                 intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23), features: int = 64, refine: int = 0) -> None:
+        """``refine`` > 0: the decoder gives that many channels per pixel to a `PixelRefine` over the image."""
         super().__init__()
         self.patch_size, self.activation = patch_size, activation
         self.intermediate_layer_idx = list(intermediate_layer_idx)
         self.norm = nn.LayerNorm(dim_in)
         self.projects = nn.ModuleList(nn.Linear(dim_in, features) for _ in self.intermediate_layer_idx)
-        self.decoder = nn.Linear(features, output_dim * patch_size * patch_size)
+        self.decoder = nn.Linear(features, (refine or output_dim) * patch_size * patch_size)
+        self.refine = PixelRefine(refine, output_dim) if refine else None
 
     def forward(self, aggregated_tokens_list: list[Tensor], images: Tensor, patch_start_idx: int,
                 frames_chunk_size: int | None = 8) -> tuple[Tensor, Tensor]:
@@ -389,8 +392,11 @@ class DPTHead(nn.Module):
         feat = sum(proj(self.norm(aggregated_tokens_list[i][:, :, patch_start_idx:]))
                    for proj, i in zip(self.projects, self.intermediate_layer_idx))
         h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
-        out = self.decoder(feat).reshape(B * S, h, w, -1).permute(0, 3, 1, 2)
-        out = F.pixel_shuffle(out, p).reshape(B, S, -1, h * p, w * p).permute(0, 1, 3, 4, 2)
+        out = self.decoder(feat).reshape(B * S, h, w, -1).permute(0, 3, 1, 2)  # (B*S, C*p*p, h, w)
+        out = F.pixel_shuffle(out, p)  # (B*S, C, H, W)
+        if self.refine is not None:
+            out = self.refine(out, images.reshape(B * S, -1, H, W))
+        out = out.reshape(B, S, -1, h * p, w * p).permute(0, 1, 3, 4, 2)  # (B, S, H, W, C)
         xyz, conf = out[..., :-1], out[..., -1]
         xyz = torch.exp(xyz) if self.activation == "exp" else torch.sign(xyz) * torch.expm1(xyz.abs())
         return xyz, 1 + conf.exp()
@@ -403,7 +409,8 @@ class VGGT(nn.Module):
                  enable_camera: bool = True, enable_point: bool = True, enable_depth: bool = True,
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
                  patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
-                 camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None) -> None:
+                 camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None,
+                 dense_refine: int = 0) -> None:
         super().__init__()
         if enable_track:
             raise NotImplementedError("the VGGT twin has no track head; pass enable_track=False")
@@ -413,8 +420,8 @@ class VGGT(nn.Module):
         dim2 = 2 * embed_dim
         self.camera_head = (CameraHead(dim2, trunk_depth=camera_trunk_depth, num_heads=camera_heads,
                                        fl_act=camera_fl_act) if enable_camera else None)
-        self.point_head = DPTHead(dim2, patch_size, 4, "inv_log", layers) if enable_point else None
-        self.depth_head = DPTHead(dim2, patch_size, 2, "exp", layers) if enable_depth else None
+        self.point_head = DPTHead(dim2, patch_size, 4, "inv_log", layers, refine=dense_refine) if enable_point else None
+        self.depth_head = DPTHead(dim2, patch_size, 2, "exp", layers, refine=dense_refine) if enable_depth else None
         self.track_head = None
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict[str, object]:
