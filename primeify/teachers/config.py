@@ -42,6 +42,7 @@ _MODEL = {
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
         "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),
+        "stem_convs": Field(int, 1, minimum=1),  # 3 x 3 convolutions of the stem at half resolution
         "dense_refine": Field(int, 0, minimum=0),
     },
 }
@@ -216,5 +217,5 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
 
         model = Pi3(embed_dim=m["embed_dim"], num_heads=m["num_heads"], dec_depth=2 * m["depth"],
                     enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"],
-                    patch_embed=m["patch_embed"], dense_refine=m["dense_refine"])
+                    patch_embed=m["patch_embed"], stem_convs=m["stem_convs"], dense_refine=m["dense_refine"])
     return model.eval()

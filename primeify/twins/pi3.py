@@ -204,14 +204,15 @@ class DinoVisionTransformer(nn.Module):
     """DINOv2-with-registers stand-in: [cls, 4 registers, patches] -> blocks -> norm."""
 
     def __init__(self, patch_size: int, embed_dim: int, depth: int, num_heads: int,
-                 num_register_tokens: int = 4, patch_embed: str = "conv") -> None:
+                 num_register_tokens: int = 4, patch_embed: str = "conv", stem_convs: int = 1) -> None:
         super().__init__()
         if patch_embed not in ("conv", "conv_stem", "conv_stem_pos"):
             raise ValueError(f"unknown patch_embed {patch_embed!r}; choose 'conv', 'conv_stem' or 'conv_stem_pos'")
         self.patch_size = patch_size
         self.num_register_tokens = num_register_tokens
         self.patch_embed = (PatchEmbed(patch_size, embed_dim) if patch_embed == "conv"
-                            else ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos"))
+                            else ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos",
+                                          convs=stem_convs))
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.register_tokens = nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim))
         self.blocks = nn.ModuleList([Block(embed_dim, num_heads) for _ in range(depth)])
@@ -304,7 +305,7 @@ class Pi3(nn.Module):
     def __init__(self, pos_type: str = "rope100", decoder_size: str = "large", *, embed_dim: int = 1024,
                  num_heads: int = 16, dec_depth: int = 36, enc_depth: int = 24, head_depth: int = 5,
                  head_dim: int = 1024, head_heads: int = 16, num_register_tokens: int = 5,
-                 patch_embed: str = "conv", dense_refine: int = 0) -> None:
+                 patch_embed: str = "conv", stem_convs: int = 1, dense_refine: int = 0) -> None:
         super().__init__()
         if decoder_size != "large" or not pos_type.startswith("rope"):
             raise NotImplementedError("like upstream, only decoder_size='large' with 'ropeF' positions is supported")
@@ -312,7 +313,8 @@ class Pi3(nn.Module):
             raise ValueError("dec_depth must be even and >= 2 (frame/global pairs)")
         self.patch_size = 14
         self.pos_type = pos_type
-        self.encoder = DinoVisionTransformer(14, embed_dim, enc_depth, num_heads, patch_embed=patch_embed)
+        self.encoder = DinoVisionTransformer(14, embed_dim, enc_depth, num_heads, patch_embed=patch_embed,
+                                             stem_convs=stem_convs)
         self.rope = RoPE2D(freq=float(pos_type[len("rope"):]))
         self.position_getter = PositionGetter()
         self.decoder = nn.ModuleList([BlockRope(embed_dim, num_heads, init_values=0.01, qk_norm=True, rope=self.rope)

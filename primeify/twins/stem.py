@@ -44,18 +44,22 @@ class ConvStem(nn.Module):
         in_chans: input channels.
         width: channels of the two 3 x 3 convolutions.
         pos_embed: add `sincos_2d` of the token grid (see the module docstring).
+        convs: 3 x 3 convolutions at half resolution; those after the first are residual (``x + act(conv(x))``).
     """
 
     def __init__(self, patch_size: int, embed_dim: int, in_chans: int = 3, width: int = 48,
-                 pos_embed: bool = False, *, device=None, dtype=None) -> None:
+                 pos_embed: bool = False, convs: int = 1, *, device=None, dtype=None) -> None:
         super().__init__()
         if patch_size % 2:
             raise ValueError(f"ConvStem needs an even patch size, got {patch_size}")
+        if convs < 1:
+            raise ValueError(f"ConvStem needs at least one convolution at half resolution, got convs={convs}")
         kw = {"device": device, "dtype": dtype}
         self.patch_size = (patch_size, patch_size)
         self.pos_embed = pos_embed
         self.conv1 = nn.Conv2d(in_chans, width, 3, stride=2, padding=1, **kw)
         self.conv2 = nn.Conv2d(width, width, 3, padding=1, **kw)
+        self.blocks = nn.ModuleList(nn.Conv2d(width, width, 3, padding=1, **kw) for _ in range(convs - 1))
         self.act = nn.GELU()
         self.proj = nn.Conv2d(width, embed_dim, patch_size // 2, stride=patch_size // 2, **kw)
 
@@ -64,6 +68,8 @@ class ConvStem(nn.Module):
         if x.shape[-2] % p or x.shape[-1] % p:
             raise ValueError(f"image size {tuple(x.shape[-2:])} is not a multiple of the patch size {p}")
         x = self.act(self.conv2(self.act(self.conv1(x))))  # (N, width, H/2, W/2)
+        for block in self.blocks:
+            x = x + self.act(block(x))
         x = self.proj(x)  # (N, D, H/p, W/p)
         rows, cols = x.shape[-2:]
         x = x.flatten(2).transpose(1, 2)  # (N, H/p * W/p, D)
