@@ -331,11 +331,13 @@ class CameraHead(nn.Module):
     """Iterative pose refinement on the camera tokens of the last layer; trunk of ``Block``/``Attention``."""
 
     def __init__(self, dim_in: int = 2048, trunk_depth: int = 4, num_heads: int = 16, mlp_ratio: int = 4,
-                 init_values: float = 0.01, fl_act: str = "relu") -> None:
+                 init_values: float = 0.01, fl_act: str = "relu", patch_mean_from: int | None = None) -> None:
+        """``patch_mean_from`` (not upstream's): add the mean of the tokens from that index on (the patches) to
+        each frame's camera token before the trunk."""
         super().__init__()
         if fl_act not in ("relu", "exp"):
             raise ValueError(f"fl_act {fl_act!r}: the twin has 'relu' (upstream's default) and 'exp'")
-        self.target_dim, self.fl_act = 9, fl_act
+        self.target_dim, self.fl_act, self.patch_mean_from = 9, fl_act, patch_mean_from
         self.trunk = nn.Sequential(*[Block(dim_in, num_heads, mlp_ratio, init_values=init_values)
                                      for _ in range(trunk_depth)])
         self.token_norm, self.trunk_norm = nn.LayerNorm(dim_in), nn.LayerNorm(dim_in)
@@ -346,7 +348,9 @@ class CameraHead(nn.Module):
         self.pose_branch = nn.Linear(dim_in, self.target_dim)
 
     def forward(self, aggregated_tokens_list: list[Tensor], num_iterations: int = 4) -> list[Tensor]:
-        tokens = self.token_norm(aggregated_tokens_list[-1][:, :, 0])
+        last = aggregated_tokens_list[-1]  # (B, S, P, C)
+        camera = last[:, :, 0] if self.patch_mean_from is None else last[:, :, 0] + last[:, :, self.patch_mean_from:].mean(2)
+        tokens = self.token_norm(camera)  # (B, S, C)
         B, S, _ = tokens.shape
         pred: Tensor | None = None
         preds: list[Tensor] = []
@@ -410,7 +414,7 @@ class VGGT(nn.Module):
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
                  patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
                  camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None,
-                 dense_refine: int = 0) -> None:
+                 dense_refine: int = 0, camera_patch_mean: bool = False) -> None:
         super().__init__()
         if enable_track:
             raise NotImplementedError("the VGGT twin has no track head; pass enable_track=False")
@@ -419,7 +423,9 @@ class VGGT(nn.Module):
                                             [max(0, int(depth * f) - 1) for f in (0.25, 0.5, 0.75, 1.0)])
         dim2 = 2 * embed_dim
         self.camera_head = (CameraHead(dim2, trunk_depth=camera_trunk_depth, num_heads=camera_heads,
-                                       fl_act=camera_fl_act) if enable_camera else None)
+                                       fl_act=camera_fl_act,
+                                       patch_mean_from=self.aggregator.patch_start_idx if camera_patch_mean else None)
+                            if enable_camera else None)
         self.point_head = DPTHead(dim2, patch_size, 4, "inv_log", layers, refine=dense_refine) if enable_point else None
         self.depth_head = DPTHead(dim2, patch_size, 2, "exp", layers, refine=dense_refine) if enable_depth else None
         self.track_head = None
