@@ -30,7 +30,23 @@ def run_show(args: argparse.Namespace) -> int:
         raise UsageError(f"no trained {args.backbone} teacher ships with primeify; train one with `primeify teacher "
                          f"train --backbone {args.backbone} --out DIR` and pass --weights DIR")
     card = read_card(folder)
-    print(json.dumps(card, indent=2) if args.json else format_card(card))
+    if not args.depth_breakdown:
+        print(json.dumps(card, indent=2) if args.json else format_card(card))
+        return 0
+    from ..adapters import get_adapter
+    from ..teachers.breakdown import BREAKDOWN, evaluate_depth_breakdown
+    from ..teachers.card import load_teacher
+
+    model, card = load_teacher(folder, args.backbone)
+    data = card["config"]["data"]
+    report = evaluate_depth_breakdown(get_adapter(args.backbone), model, data, args.views)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"{card['name']}: depth AbsRel (sequence-aligned) on {report['scenes']} held-out scenes of {args.views} views, "
+          "with parts of the prediction swapped for the truth's (primeify/teachers/breakdown.py)")
+    for key in BREAKDOWN:
+        print(f"  {key:<22} {report[key]:.4f}")
     return 0
 
 
@@ -50,4 +66,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     show.add_argument("--backbone", required=True, choices=list(TEACHER_NAMES))
     show.add_argument("--weights", help="teacher folder (default: the shipped one)")
     show.add_argument("--json", action="store_true")
+    show.add_argument("--depth-breakdown", action="store_true",
+                      help="instead of the card, run the teacher and say where its depth error lies: in the patch-level "
+                      "layout or within the patches")
+    show.add_argument("--views", type=int, default=8, help="views per held-out scene for --depth-breakdown")
     show.set_defaults(func=run_show)

@@ -1,0 +1,69 @@
+"""Where a teacher's depth error lies: in its patch-level layout or within the patches.
+
+A twin predicts each p x p patch of the depth map from that patch's token. Its error has two parts:
+the mean log depth of each patch (the scene's layout at the token grid, which the backbone must get
+right) and the detail inside each patch (edges, slopes: the dense head's job). Swapping one part for
+the truth's and scoring again says which part costs the AbsRel: ``true_patch_means`` keeps the
+model's detail on the true patch means, ``true_detail`` the true detail on the model's patch means,
+and ``true_patch_means_only`` is the truth's patch means with no detail at all, what a perfect
+token-grid prediction scores without any head (a floor for a head that cannot place an edge inside
+a patch). All in log depth after the sequence's median scale, scored as `depth_metrics` does.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..data.synthetic import SyntheticScenes
+from ..evaluate.metrics import depth_metrics, median_scale
+
+if TYPE_CHECKING:
+    from ..adapters import Adapter
+
+__all__ = ["BREAKDOWN", "patch_means", "depth_breakdown", "evaluate_depth_breakdown"]
+
+BREAKDOWN = ("model", "true_patch_means", "true_detail", "true_patch_means_only")
+
+
+def patch_means(values: Tensor, valid: Tensor, patch: int) -> Tensor:
+    """(S, H, W) -> (S, H, W): every pixel gets the mean of ``values`` over the valid pixels of its p x p patch
+    (0 in a patch with none)."""
+    w = valid.to(values.dtype)[:, None]  # (S, 1, H, W)
+    total = F.avg_pool2d(values[:, None] * w, patch)  # (S, 1, H/p, W/p)
+    count = F.avg_pool2d(w, patch)
+    means = torch.where(count > 0, total / count.clamp_min(1e-12), torch.zeros_like(total))
+    return F.interpolate(means, scale_factor=patch, mode="nearest")[:, 0]  # (S, H, W)
+
+
+def depth_breakdown(pred: Tensor, depth: Tensor, valid: Tensor, patch: int) -> dict[str, float]:
+    """Sequence-aligned AbsRel of ``pred`` (S, H, W) and of its parts swapped for the truth's (`BREAKDOWN`)."""
+    pred, depth = pred.double(), depth.double()
+    scaled = pred * median_scale(pred, depth, valid, align="sequence")
+    lp = scaled.clamp_min(1e-12).log()
+    lt = torch.where(valid, depth.clamp_min(1e-12).log(), torch.zeros_like(depth))
+    mp, mt = patch_means(lp, valid, patch), patch_means(lt, valid, patch)
+    parts = {"model": lp, "true_patch_means": mt + (lp - mp), "true_detail": mp + (lt - mt),
+             "true_patch_means_only": mt}
+    return {k: float(depth_metrics(v.exp(), depth, valid, align="sequence")["abs_rel"]) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def evaluate_depth_breakdown(adapter: Adapter, model: nn.Module, data: dict[str, Any], views: int = 8,
+                             scenes: int | None = None, device: str = "cpu") -> dict[str, Any]:
+    """`depth_breakdown` averaged over the held-out scenes of ``data`` (a teacher config's section), as
+    `evaluate_teacher` draws them."""
+    scenes = scenes or data["held_out_scenes"]
+    height, width = data["height"], data["width"]
+    dataset = SyntheticScenes(scenes, views, height, width, seed=data["held_out_seed"])
+    model.eval()
+    rows = []
+    for i in range(scenes):
+        sample = dataset[i]
+        outputs = adapter.forward(model, sample["images"][None].to(device))
+        pred = adapter.geometry(outputs, height, width)["depth"][0].float().cpu()
+        rows.append(depth_breakdown(pred, sample["depth"], sample["valid"], adapter.patch_size))
+    return {"views": views, "scenes": scenes, **{k: sum(r[k] for r in rows) / len(rows) for k in BREAKDOWN}}
