@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from typing import Any, cast
 
 from .common import UsageError, run_arguments
 
@@ -33,13 +33,14 @@ def run_show(args: argparse.Namespace) -> int:
     if not args.depth_breakdown:
         print(json.dumps(card, indent=2) if args.json else format_card(card))
         return 0
-    from ..adapters import get_adapter
+    from ..adapters import Adapter, get_adapter
     from ..teachers.breakdown import BREAKDOWN, evaluate_depth_breakdown
     from ..teachers.card import load_teacher
 
     model, card = load_teacher(folder, args.backbone)
     data = card["config"]["data"]
-    report = evaluate_depth_breakdown(get_adapter(args.backbone), model, data, args.views)
+    adapter = cast(Adapter, get_adapter(args.backbone))  # a teacher's backbone (vggt, pi3) is built in
+    report = evaluate_depth_breakdown(adapter, model, data, args.views)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
