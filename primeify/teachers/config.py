@@ -32,6 +32,7 @@ _MODEL = {
         "camera_trunk_depth": Field(int, 3, minimum=1),
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
         "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
+        "stem_convs": Field(int, 1, minimum=1),  # 3 x 3 convolutions of the stem at half resolution
         "dense_refine": Field(int, 0, minimum=0),  # channels per pixel into primeify.twins.refine (0: linear heads)
         "camera_patch_mean": Field(bool, False),  # the camera head also reads the mean patch token
     },
@@ -210,7 +211,8 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
         vggt = VGGT(img_size=max(data["height"], data["width"]), embed_dim=m["embed_dim"], depth=m["depth"],
                     num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
                     camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"],
-                    dense_refine=m["dense_refine"], camera_patch_mean=m["camera_patch_mean"])
+                    dense_refine=m["dense_refine"], camera_patch_mean=m["camera_patch_mean"],
+                    stem_convs=m["stem_convs"])
         vggt.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
         model: nn.Module = vggt
     else:

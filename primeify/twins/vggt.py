@@ -250,10 +250,11 @@ class Aggregator(nn.Module):
                  qkv_bias: bool = True, proj_bias: bool = True, ffn_bias: bool = True,
                  patch_embed: str = "dinov2_vitl14_reg", aa_order: Sequence[str] = ("frame", "global"),
                  aa_block_size: int = 1, qk_norm: bool = True, rope_freq: int = 100,
-                 init_values: float = 0.01) -> None:
+                 init_values: float = 0.01, stem_convs: int = 1) -> None:
         super().__init__()
         if patch_embed.startswith("conv_stem"):  # the trained teachers' encoder (`primeify.twins.stem`)
-            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos")
+            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos",
+                                                   convs=stem_convs)
         elif "conv" in patch_embed:
             self.patch_embed = PatchEmbed(img_size, patch_size, 3, embed_dim)
         elif patch_embed in _DINO_DIMS:
@@ -414,11 +415,12 @@ class VGGT(nn.Module):
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
                  patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
                  camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None,
-                 dense_refine: int = 0, camera_patch_mean: bool = False) -> None:
+                 dense_refine: int = 0, camera_patch_mean: bool = False, stem_convs: int = 1) -> None:
         super().__init__()
         if enable_track:
             raise NotImplementedError("the VGGT twin has no track head; pass enable_track=False")
-        self.aggregator = Aggregator(img_size, patch_size, embed_dim, depth, num_heads, patch_embed=patch_embed)
+        self.aggregator = Aggregator(img_size, patch_size, embed_dim, depth, num_heads, patch_embed=patch_embed,
+                                     stem_convs=stem_convs)
         layers = intermediate_layer_idx or ((4, 11, 17, 23) if depth == 24 else
                                             [max(0, int(depth * f) - 1) for f in (0.25, 0.5, 0.75, 1.0)])
         dim2 = 2 * embed_dim
