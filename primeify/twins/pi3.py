@@ -27,7 +27,9 @@ Pure torch, no dependency on the upstream package. It reproduces what primeify's
 Simplified: the encoder has no learned position embedding (upstream interpolates DINOv2's), no mask
 token and any depth; the camera head is a mean-pool MLP (upstream: residual MLPs + avg pool) with the
 same SVD orthogonalisation. Extra keyword-only constructor arguments (upstream hard-codes them):
-``embed_dim``, ``num_heads``, ``dec_depth``, ``enc_depth``, ``head_depth``, ``head_dim``.
+``embed_dim``, ``num_heads``, ``dec_depth``, ``enc_depth``, ``head_depth``, ``head_dim``, and for training
+teachers ``patch_embed`` / ``stem_convs`` (`primeify.twins.stem.ConvStem`) and ``dense_refine`` (the point and
+confidence heads end in `primeify.twins.refine.PixelRefine`; 0, the default, is upstream's linear head).
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ and textures. The teachers train from scratch on a few thousand scenes, and a Vi
 view of the pixels is one strided convolution learns local structure slowly (its depth maps come
 out as a mosaic of patches). Early convolutions fix that at little cost (Xiao et al., "Early
 Convolutions Help Transformers See Better", 2021): a 3 x 3 stride-2 convolution, a 3 x 3 one, and
-a patchifying convolution over the rest of the patch. Same input and output as ``PatchEmbed``.
+a patchifying convolution over the rest of the patch (``convs`` > 1 adds residual 3 x 3 convolutions at half
+resolution before it). Same input and output as ``PatchEmbed``.
 
 ``pos_embed=True`` adds a fixed 2D sine-cosine embedding of each token's grid position (MAE's). DINOv2
 adds a learned absolute embedding at this point, and without one a token's value does not say where
@@ -42,7 +43,7 @@ class ConvStem(nn.Module):
         patch_size: the token grid's stride p in pixels (even).
         embed_dim: token width D.
         in_chans: input channels.
-        width: channels of the two 3 x 3 convolutions.
+        width: channels of the 3 x 3 convolutions.
         pos_embed: add `sincos_2d` of the token grid (see the module docstring).
         convs: 3 x 3 convolutions at half resolution; those after the first are residual (``x + act(conv(x))``).
     """

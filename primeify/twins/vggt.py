@@ -20,7 +20,9 @@ Linear, there is no track head, and the twin adds ``depth``/``num_heads``/``patc
 that upstream ``VGGT`` hard-codes (``camera_fl_act`` is upstream ``CameraHead``'s ``fl_act``: "relu" there;
 the trained teacher takes "exp", as a field of view stuck below zero under a ReLU never recovers).
 ``patch_embed="conv_stem"`` is `primeify.twins.stem.ConvStem` (the teachers' stand-in for a pretrained
-encoder), and ``Aggregator.checkpointing = False`` skips the activation recomputation in training.
+encoder; ``stem_convs`` its convolutions), and ``Aggregator.checkpointing = False`` skips the activation
+recomputation in training. Options for training teachers, off by default: ``dense_refine`` (the dense heads end in
+`primeify.twins.refine.PixelRefine`) and ``camera_patch_mean`` (the camera head also reads the mean patch token).
 """
 
 from __future__ import annotations
