@@ -109,6 +109,9 @@ if __name__ == "__main__":
     import torch
 
     torch.set_num_threads(1)  # every run of a comparison computes alike, bit for bit
+    # Ctrl-C as in a terminal, also where the test runner was started in the background (a shell without job control
+    # starts background commands with SIGINT ignored, and the children inherit that)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     install(fault)
     from primeify.cli import main
 
