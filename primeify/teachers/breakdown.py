@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..data.synthetic import SyntheticScenes
 from ..evaluate.metrics import depth_metrics, median_scale
+from .evaluate import held_out_predictions, mean_rows
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
@@ -51,19 +51,11 @@ def depth_breakdown(pred: Tensor, depth: Tensor, valid: Tensor, patch: int) -> d
     return {k: float(depth_metrics(v.exp(), depth, valid, align="sequence")["abs_rel"]) for k, v in parts.items()}
 
 
-@torch.no_grad()
 def evaluate_depth_breakdown(adapter: Adapter, model: nn.Module, data: dict[str, Any], views: int = 8,
                              scenes: int | None = None, device: str = "cpu") -> dict[str, Any]:
     """`depth_breakdown` averaged over the held-out scenes of ``data`` (a teacher config's section), as
     `evaluate_teacher` draws them."""
     scenes = scenes or data["held_out_scenes"]
-    height, width = data["height"], data["width"]
-    dataset = SyntheticScenes(scenes, views, height, width, seed=data["held_out_seed"])
-    model.eval()
-    rows = []
-    for i in range(scenes):
-        sample = dataset[i]
-        outputs = adapter.forward(model, sample["images"][None].to(device))
-        pred = adapter.geometry(outputs, height, width)["depth"][0].float().cpu()
-        rows.append(depth_breakdown(pred, sample["depth"], sample["valid"], adapter.patch_size))
-    return {"views": views, "scenes": scenes, **{k: sum(r[k] for r in rows) / len(rows) for k in BREAKDOWN}}
+    rows = [depth_breakdown(pred["depth"], sample["depth"], sample["valid"], adapter.patch_size)
+            for sample, pred in held_out_predictions(adapter, model, data, views, scenes, device)]
+    return {"views": views, "scenes": scenes, **mean_rows(rows)}

@@ -13,7 +13,7 @@ identity cameras.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -25,7 +25,7 @@ from ..evaluate.metrics import depth_metrics, pointcloud_metrics, pose_metrics
 if TYPE_CHECKING:
     from ..adapters import Adapter
 
-__all__ = ["METRICS", "geometry_scores", "evaluate_teacher", "format_teacher_table"]
+__all__ = ["METRICS", "geometry_scores", "held_out_predictions", "mean_rows", "evaluate_teacher", "format_teacher_table"]
 
 METRICS = ("abs_rel_seq", "delta_seq", "abs_rel_frame", "delta_frame", "rra@30", "rta@30", "auc@30",
            "acc", "comp", "cd")
@@ -59,8 +59,22 @@ def _baseline(sample: dict[str, Tensor]) -> dict[str, Tensor]:
     return {"depth": torch.ones(S, H, W), "extrinsics": eye, "points": rays}
 
 
-def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+def mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: sum(r[k] for r in rows) / len(rows) for k in rows[0]}
+
+
+@torch.no_grad()
+def held_out_predictions(adapter: Adapter, model: nn.Module, data: dict[str, Any], views: int, scenes: int,
+                         device: str = "cpu") -> Iterator[tuple[dict[str, Tensor], dict[str, Tensor]]]:
+    """(sample, prediction) for each of the first ``scenes`` held-out scenes of ``views`` views: the prediction's
+    ``depth``, ``extrinsics`` and ``points`` for the first (only) sequence, float32 on the CPU."""
+    height, width = data["height"], data["width"]
+    dataset = SyntheticScenes(scenes, views, height, width, seed=data["held_out_seed"])
+    model.eval()
+    for i in range(scenes):
+        sample = dataset[i]
+        outputs = adapter.forward(model, sample["images"][None].to(device))
+        yield sample, {k: v[0].float().cpu() for k, v in adapter.geometry(outputs, height, width).items()}
 
 
 @torch.no_grad()
@@ -71,20 +85,15 @@ def evaluate_teacher(adapter: Adapter, model: nn.Module, data: dict[str, Any], v
     Returns ``{"seed", "scenes", "height", "width", "views": {S: {"teacher": {...}, "baseline": {...}}}}``.
     """
     scenes = scenes or data["held_out_scenes"]
-    height, width = data["height"], data["width"]
-    model.eval()
     table: dict[str, Any] = {}
     for count in views:
-        dataset = SyntheticScenes(scenes, count, height, width, seed=data["held_out_seed"])
         teacher_rows, baseline_rows = [], []
-        for i in range(scenes):
-            sample = dataset[i]
-            outputs = adapter.forward(model, sample["images"][None].to(device))
-            geo = {k: v[0].float().cpu() for k, v in adapter.geometry(outputs, height, width).items()}
+        for sample, geo in held_out_predictions(adapter, model, data, count, scenes, device):
             teacher_rows.append(geometry_scores(geo, sample))
             baseline_rows.append(geometry_scores(_baseline(sample), sample))
-        table[str(count)] = {"teacher": _mean(teacher_rows), "baseline": _mean(baseline_rows)}
-    return {"seed": data["held_out_seed"], "scenes": scenes, "height": height, "width": width, "views": table}
+        table[str(count)] = {"teacher": mean_rows(teacher_rows), "baseline": mean_rows(baseline_rows)}
+    return {"seed": data["held_out_seed"], "scenes": scenes, "height": data["height"], "width": data["width"],
+            "views": table}
 
 
 def format_teacher_table(report: dict[str, Any]) -> str:
