@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..errors import TeacherError
-from .config import TEACHER_NAMES, build_model, teacher_config
+from .config import TEACHER_NAMES, build_model, saved_teacher_config
 
 __all__ = ["CARD_NAME", "WEIGHTS_NAME", "FORMAT", "save_teacher", "read_card", "load_teacher", "shipped_teacher_dir",
            "pretrained", "is_teacher_dir", "describe_teacher"]
@@ -112,7 +112,7 @@ def load_teacher(folder: str | Path, backbone: str | None = None) -> tuple[nn.Mo
             [k for k in shapes if shapes[k] != card["weights"]["tensors"][k]]
         raise TeacherError(f"{path} does not match its card: tensors differ ({', '.join(odd[:4])})")
     try:
-        cfg = teacher_config(card["backbone"], raw=card["config"], source=f"{folder / CARD_NAME} config")
+        cfg = saved_teacher_config(card["config"], card["backbone"], f"{folder / CARD_NAME} config")
     except ValueError as exc:
         raise TeacherError(str(exc)) from exc
     model = build_model(cfg)

@@ -18,8 +18,8 @@ from torch import nn
 
 from ..recipe import Field, RecipeError, merge, parse_overrides, validate_schema
 
-__all__ = ["TEACHER_NAMES", "teacher_config", "load_teacher_config", "dump_teacher_config", "scene_options",
-           "build_model"]
+__all__ = ["TEACHER_NAMES", "teacher_config", "saved_teacher_config", "load_teacher_config", "dump_teacher_config",
+           "scene_options", "build_model"]
 
 # The shipped trained teacher of each backbone.
 TEACHER_NAMES = {"vggt": "vggt-s", "pi3": "pi3-s"}
@@ -87,7 +87,8 @@ _TRAIN_STEPS = {"vggt": 6000, "pi3": 10000}
 # pi3-s sees 70 x 84 images (30 patches a frame, 48 at 84 x 112): 10000 steps take the hour that 7000 took at 84 x 112.
 _IMAGE_SIZE = {"vggt": (84, 112), "pi3": (70, 84)}
 # Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
-_PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0}}
+_PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0},
+                                        "model": {"stem_convs": 1}}
 
 
 def _schema(backbone: str) -> dict[str, Any]:
@@ -173,19 +174,24 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
     return cfg
 
 
-def load_teacher_config(path: str | Path, backbone: str | None = None, overrides: Sequence[str] = ()) -> dict[str, Any]:
-    """A configuration saved by `dump_teacher_config` (a run's ``teacher.yaml``), validated again.
+def saved_teacher_config(raw: dict[str, Any], backbone: str | None = None,
+                         source: str = "saved teacher configuration") -> dict[str, Any]:
+    """A configuration primeify saved (a run's ``teacher.yaml``, a card's ``config``), validated again.
 
-    A key the saved file predates (`_PREDATED`) takes the value that run trained with, not today's default, so that
-    ``--resume`` continues the run it was started as."""
-    raw = yaml.safe_load(Path(path).read_text()) or {}
+    A key the saved configuration predates (`_PREDATED`) takes the value that run trained with, not today's default,
+    so that ``--resume`` continues the run it was started as and an older card builds the model it was trained as."""
     if not isinstance(raw, dict):
-        raise RecipeError(["expected a mapping"], str(path))
+        raise RecipeError(["expected a mapping"], source)
     raw = merge(_PREDATED, raw)  # teacher_config copies raw before it changes anything
     found = raw.get("backbone")
     if backbone is not None and found not in (None, backbone):
-        raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], str(path))
-    return teacher_config(cast(str, backbone or found), overrides, raw, str(path))  # teacher_config refuses a non-name
+        raise RecipeError([f"backbone: {found!r} conflicts with --backbone {backbone}"], source)
+    return teacher_config(cast(str, backbone or found), (), raw, source)  # teacher_config refuses a non-name
+
+
+def load_teacher_config(path: str | Path, backbone: str | None = None) -> dict[str, Any]:
+    """A configuration saved by `dump_teacher_config` (a run's ``teacher.yaml``): `saved_teacher_config` of the file."""
+    return saved_teacher_config(yaml.safe_load(Path(path).read_text()) or {}, backbone, str(path))
 
 
 def dump_teacher_config(cfg: dict[str, Any], path: str | Path) -> None:

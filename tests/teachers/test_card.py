@@ -70,3 +70,21 @@ def test_a_teacher_of_another_backbone_is_refused_naming_the_right_one(folder, c
 def test_a_folder_without_a_card_is_not_taken_for_a_teacher(tmp_path):
     with pytest.raises(TeacherError, match="holds no card.json"):
         load_teacher(tmp_path)
+
+
+def test_a_card_that_predates_a_model_option_builds_the_model_it_was_trained_as(tmp_path, monkeypatch):
+    from primeify.recipe import Field
+    from primeify.teachers import config
+
+    cfg = teacher_config("pi3", [*TINY, "model.stem_convs=1"])
+    model = build_model(cfg, seed=3)
+    save_teacher(model, cfg, tmp_path, {"training": {"steps": 0}})
+    card_path = tmp_path / "card.json"
+    card = json.loads(card_path.read_text())
+    del card["config"]["model"]["stem_convs"]  # written before the option existed
+    card_path.write_text(json.dumps(card))
+    # whatever today's default, the card's model is the one-convolution stem its weights fit
+    monkeypatch.setitem(config._MODEL["pi3"], "stem_convs", Field(int, 4, minimum=1))
+    assert teacher_config("pi3")["model"]["stem_convs"] == 4
+    loaded, _ = load_teacher(tmp_path, "pi3")
+    assert len(loaded.encoder.patch_embed.blocks) == 0
