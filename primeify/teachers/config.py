@@ -44,7 +44,8 @@ _MODEL = {
         "head_dim": Field(int, 96, minimum=8),
         "head_heads": Field(int, 3, minimum=1),
         "patch_embed": Field(str, "conv_stem", choices=("conv", "conv_stem", "conv_stem_pos")),
-        "stem_convs": Field(int, 1, minimum=1),  # 3 x 3 convolutions of the stem at half resolution
+        # 4: three residual convolutions more than the plain stem; pi3-s's depth and poses both came in sooner
+        "stem_convs": Field(int, 4, minimum=1),
         "dense_refine": Field(int, 0, minimum=0),
     },
 }

@@ -6,7 +6,8 @@ import pytest
 
 from primeify.adapters import get_adapter
 from primeify.cli import main
-from primeify.teachers import evaluate_teacher, load_teacher, pretrained, shipped_teacher_dir
+from primeify.teachers import evaluate_teacher, load_teacher, pretrained, read_card, shipped_teacher_dir, teacher_config
+from primeify.teachers.config import saved_teacher_config
 
 BACKBONES = ["vggt", "pi3"]
 POSE_FLOOR_REACHED = {"pi3"}
@@ -31,6 +32,14 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     if backbone in POSE_FLOOR_REACHED:
         assert teacher["auc@30"] >= 0.40
     assert card["attention"]["selective_share"] > 0.1  # the router has heads to find
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_the_default_configuration_is_the_shipped_teachers(backbone):
+    # `primeify teacher train --backbone B` with no overrides trains the shipped teacher again
+    card = read_card(shipped_teacher_dir(backbone))
+    assert saved_teacher_config(card["config"]) == teacher_config(backbone)
+    assert card["training"]["command"] == f"primeify teacher train --backbone {backbone} --out DIR"
 
 
 def test_held_out_scenes_are_not_training_scenes():
