@@ -47,6 +47,7 @@ _MODEL = {
         # 4: three residual convolutions more than the plain stem; pi3-s's depth and poses both came in sooner
         "stem_convs": Field(int, 4, minimum=1),
         "dense_refine": Field(int, 0, minimum=0),
+        "dense_skip": Field(bool, False),  # the refinement also reads the stem's half-resolution features
     },
 }
 
@@ -170,6 +171,9 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
     model = cfg["model"]
     if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
         errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")
+    if model.get("dense_skip") and (model["dense_refine"] == 0 or model["patch_embed"] == "conv"):
+        errors.append("model.dense_skip: needs model.dense_refine > 0 and a convolutional model.patch_embed "
+                      f"(got {model['dense_refine']} and {model['patch_embed']!r})")
     if errors:
         raise RecipeError(errors, source)
     return cfg
@@ -227,5 +231,6 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
 
         model = Pi3(embed_dim=m["embed_dim"], num_heads=m["num_heads"], dec_depth=2 * m["depth"],
                     enc_depth=m["encoder_depth"], head_depth=1, head_dim=m["head_dim"], head_heads=m["head_heads"],
-                    patch_embed=m["patch_embed"], stem_convs=m["stem_convs"], dense_refine=m["dense_refine"])
+                    patch_embed=m["patch_embed"], stem_convs=m["stem_convs"], dense_refine=m["dense_refine"],
+                    dense_skip=m["dense_skip"])
     return model.eval()

@@ -28,8 +28,9 @@ Simplified: the encoder has no learned position embedding (upstream interpolates
 token and any depth; the camera head is a mean-pool MLP (upstream: residual MLPs + avg pool) with the
 same SVD orthogonalisation. Extra keyword-only constructor arguments (upstream hard-codes them):
 ``embed_dim``, ``num_heads``, ``dec_depth``, ``enc_depth``, ``head_depth``, ``head_dim``, and for training
-teachers ``patch_embed`` / ``stem_convs`` (`primeify.twins.stem.ConvStem`) and ``dense_refine`` (the point and
-confidence heads end in `primeify.twins.refine.PixelRefine`; 0, the default, is upstream's linear head).
+teachers ``patch_embed`` / ``stem_convs`` (`primeify.twins.stem.ConvStem`), ``dense_refine`` (the point and
+confidence heads end in `primeify.twins.refine.PixelRefine`; 0, the default, is upstream's linear head) and
+``dense_skip`` (that refinement also reads the stem's half-resolution features).
 """
 
 from __future__ import annotations
@@ -222,16 +223,23 @@ class DinoVisionTransformer(nn.Module):
         nn.init.normal_(self.cls_token, std=1e-6)
         nn.init.normal_(self.register_tokens, std=1e-6)
 
-    def forward(self, x: Tensor, is_training: bool = False) -> dict[str, Tensor]:
-        x = self.patch_embed(x)
+    def forward(self, x: Tensor, is_training: bool = False, return_stem: bool = False) -> dict[str, Tensor]:
+        """``return_stem`` (a `ConvStem` only): the output also holds its half-resolution maps, ``stem_features``."""
+        stem = None
+        if return_stem:
+            if not isinstance(self.patch_embed, ConvStem):
+                raise ValueError("return_stem needs a convolutional stem (patch_embed 'conv_stem' or 'conv_stem_pos')")
+            x, stem = self.patch_embed(x, return_features=True)
+        else:
+            x = self.patch_embed(x)
         n = x.shape[0]
         x = torch.cat([self.cls_token.expand(n, -1, -1), self.register_tokens.expand(n, -1, -1), x], dim=1)
         for blk in self.blocks:
             x = blk(x)
         x = self.norm(x)
         r = self.num_register_tokens
-        return {"x_norm_clstoken": x[:, 0], "x_norm_regtokens": x[:, 1:r + 1],
-                "x_norm_patchtokens": x[:, r + 1:]}
+        out = {"x_norm_clstoken": x[:, 0], "x_norm_regtokens": x[:, 1:r + 1], "x_norm_patchtokens": x[:, r + 1:]}
+        return out if stem is None else {**out, "stem_features": stem}
 
 
 class TransformerDecoder(nn.Module):
@@ -254,13 +262,15 @@ class TransformerDecoder(nn.Module):
 class LinearPts3d(nn.Module):
     """Per-patch linear map to ``output_dim * patch**2`` values, pixel-shuffled to (B, H, W, output_dim).
 
-    ``refine`` > 0 (not upstream's): the map gives that many channels per pixel to a `PixelRefine` over ``images``."""
+    ``refine`` > 0 (not upstream's): the map gives that many channels per pixel to a `PixelRefine` over ``images``
+    (``guide_chans`` channels: the image, and the stem's features under ``dense_skip``)."""
 
-    def __init__(self, patch_size: int, dec_embed_dim: int, output_dim: int = 3, refine: int = 0) -> None:
+    def __init__(self, patch_size: int, dec_embed_dim: int, output_dim: int = 3, refine: int = 0,
+                 guide_chans: int = 3) -> None:
         super().__init__()
         self.patch_size = patch_size
         self.proj = nn.Linear(dec_embed_dim, (refine or output_dim) * patch_size ** 2)
-        self.refine = PixelRefine(refine, output_dim) if refine else None
+        self.refine = PixelRefine(refine, output_dim, image_chans=guide_chans) if refine else None
 
     def forward(self, decout: list, img_shape: tuple[int, int], images: Tensor | None = None) -> Tensor:
         H, W = img_shape
@@ -307,12 +317,17 @@ class Pi3(nn.Module):
     def __init__(self, pos_type: str = "rope100", decoder_size: str = "large", *, embed_dim: int = 1024,
                  num_heads: int = 16, dec_depth: int = 36, enc_depth: int = 24, head_depth: int = 5,
                  head_dim: int = 1024, head_heads: int = 16, num_register_tokens: int = 5,
-                 patch_embed: str = "conv", stem_convs: int = 1, dense_refine: int = 0) -> None:
+                 patch_embed: str = "conv", stem_convs: int = 1, dense_refine: int = 0, dense_skip: bool = False) -> None:
         super().__init__()
         if decoder_size != "large" or not pos_type.startswith("rope"):
             raise NotImplementedError("like upstream, only decoder_size='large' with 'ropeF' positions is supported")
         if dec_depth < 2 or dec_depth % 2:
             raise ValueError("dec_depth must be even and >= 2 (frame/global pairs)")
+        if dense_skip and (not dense_refine or patch_embed == "conv"):
+            raise ValueError("dense_skip feeds the stem's features to the dense heads' refinement: it needs "
+                             f"dense_refine > 0 and a convolutional stem (got dense_refine={dense_refine}, "
+                             f"patch_embed={patch_embed!r})")
+        self.dense_skip = dense_skip
         self.patch_size = 14
         self.pos_type = pos_type
         self.encoder = DinoVisionTransformer(14, embed_dim, enc_depth, num_heads, patch_embed=patch_embed,
@@ -325,9 +340,11 @@ class Pi3(nn.Module):
         self.patch_start_idx = num_register_tokens
         self.register_token = nn.Parameter(torch.randn(1, 1, num_register_tokens, embed_dim) * 1e-6)
         self.point_decoder = TransformerDecoder(2 * embed_dim, head_dim, head_dim, head_depth, head_heads, self.rope)
-        self.point_head = LinearPts3d(14, head_dim, 3, refine=dense_refine)
+        stem = self.encoder.patch_embed
+        guide = 3 + (stem.width if dense_skip and isinstance(stem, ConvStem) else 0)
+        self.point_head = LinearPts3d(14, head_dim, 3, refine=dense_refine, guide_chans=guide)
         self.conf_decoder = TransformerDecoder(2 * embed_dim, head_dim, head_dim, head_depth, head_heads, self.rope)
-        self.conf_head = LinearPts3d(14, head_dim, 1, refine=dense_refine)
+        self.conf_head = LinearPts3d(14, head_dim, 1, refine=dense_refine, guide_chans=guide)
         cam_dim = max(head_dim // 2, 8)
         self.camera_decoder = TransformerDecoder(2 * embed_dim, cam_dim, head_dim, head_depth, head_heads, self.rope)
         self.camera_head = CameraHead(cam_dim)
@@ -357,13 +374,16 @@ class Pi3(nn.Module):
         imgs = (imgs - self.image_mean) / self.image_std
         B, N, C, H, W = imgs.shape
         patch_h, patch_w = H // self.patch_size, W // self.patch_size
-        hidden = self.encoder(imgs.reshape(B * N, C, H, W), is_training=True)["x_norm_patchtokens"]
-        hidden, pos = self.decode(hidden, N, H, W)
+        encoded = self.encoder(imgs.reshape(B * N, C, H, W), is_training=True, return_stem=self.dense_skip)
+        hidden, pos = self.decode(encoded["x_norm_patchtokens"], N, H, W)
         s = self.patch_start_idx
         point_hidden = self.point_decoder(hidden, xpos=pos).float()
         conf_hidden = self.conf_decoder(hidden, xpos=pos).float()
         camera_hidden = self.camera_decoder(hidden, xpos=pos).float()
         flat = imgs.reshape(B * N, C, H, W)
+        if self.dense_skip:  # the refinement also reads the stem's half-resolution maps, upsampled to the pixels
+            stem = F.interpolate(encoded["stem_features"], size=(H, W), mode="bilinear", align_corners=False)
+            flat = torch.cat([flat, stem.to(flat.dtype)], dim=1)  # (B*N, 3 + width, H, W)
         ret = self.point_head([point_hidden[:, s:]], (H, W), images=flat).reshape(B, N, H, W, -1)
         xy, z = ret.split([2, 1], dim=-1)
         z = torch.exp(z)

@@ -57,23 +57,26 @@ class ConvStem(nn.Module):
             raise ValueError(f"ConvStem needs at least one convolution at half resolution, got convs={convs}")
         kw = {"device": device, "dtype": dtype}
         self.patch_size = (patch_size, patch_size)
-        self.pos_embed = pos_embed
+        self.pos_embed, self.width = pos_embed, width
         self.conv1 = nn.Conv2d(in_chans, width, 3, stride=2, padding=1, **kw)
         self.conv2 = nn.Conv2d(width, width, 3, padding=1, **kw)
         self.blocks = nn.ModuleList(nn.Conv2d(width, width, 3, padding=1, **kw) for _ in range(convs - 1))
         self.act = nn.GELU()
         self.proj = nn.Conv2d(width, embed_dim, patch_size // 2, stride=patch_size // 2, **kw)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, return_features: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Tokens (N, H/p * W/p, D); with ``return_features`` also the half-resolution maps (N, width, H/2, W/2)
+        the patchify reads, for a dense head that wants the pixels' detail back (``dense_skip``)."""
         p = self.patch_size[0]
         if x.shape[-2] % p or x.shape[-1] % p:
             raise ValueError(f"image size {tuple(x.shape[-2:])} is not a multiple of the patch size {p}")
         x = self.act(self.conv2(self.act(self.conv1(x))))  # (N, width, H/2, W/2)
         for block in self.blocks:
             x = x + self.act(block(x))
+        features = x
         x = self.proj(x)  # (N, D, H/p, W/p)
         rows, cols = x.shape[-2:]
         x = x.flatten(2).transpose(1, 2)  # (N, H/p * W/p, D)
         if self.pos_embed:
             x = x + sincos_2d(rows, cols, x.shape[-1], device=x.device).to(x.dtype)
-        return x
+        return (x, features) if return_features else x

@@ -1,9 +1,10 @@
-"""PixelRefine and the twins' refined dense heads (``dense_refine``)."""
+"""PixelRefine and the twins' refined dense heads (``dense_refine``, Pi3's ``dense_skip``)."""
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from primeify.recipe import RecipeError
 from primeify.teachers.config import build_model, teacher_config
 from primeify.twins.pi3 import LinearPts3d
 from primeify.twins.refine import PixelRefine
@@ -82,3 +83,37 @@ def test_refined_teacher_matches_the_linear_one_before_training(backbone: str) -
     keys = ("depth", "world_points") if backbone == "vggt" else ("local_points", "conf", "points")
     for key in keys:
         torch.testing.assert_close(b[key], a[key])
+
+
+_TINY_PI3 = ["data.height=28", "data.width=42", "model.embed_dim=32", "model.num_heads=2", "model.depth=2",
+             "model.head_dim=16", "model.head_heads=2", "model.dense_refine=4"]
+
+
+def test_skip_refinement_reads_the_stem_features_beside_the_image() -> None:
+    """The skip model's refinement sees [decoder channels, image, stem features]; with its weights on the stem's
+    channels zeroed it is the refined model without the skip, and with them it is not."""
+    plain = build_model(teacher_config("pi3", _TINY_PI3), seed=0)
+    skip = build_model(teacher_config("pi3", [*_TINY_PI3, "model.dense_skip=true"]), seed=0)
+    width = skip.encoder.patch_embed.width
+    with torch.no_grad():  # a trained refinement: its last convolution no longer zero
+        for head in (plain.point_head, plain.conf_head):
+            head.refine.conv2.weight.normal_(std=0.1, generator=torch.Generator().manual_seed(2))
+    own = skip.state_dict()
+    for name, value in plain.state_dict().items():
+        if name.endswith("refine.conv1.weight"):  # (hidden, 4 + 3 [+ stem], 3, 3)
+            assert own[name].shape[1] == value.shape[1] + width
+            own[name] = torch.cat([value, torch.zeros(value.shape[0], width, 3, 3)], dim=1)
+        else:
+            own[name] = value.clone()
+    skip.load_state_dict(own)
+    images = torch.rand(1, 3, 3, 28, 42, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        torch.testing.assert_close(skip(images)["local_points"], plain(images)["local_points"])
+        skip.point_head.refine.conv1.weight[:, -width:].normal_(generator=torch.Generator().manual_seed(3))
+        assert not torch.allclose(skip(images)["local_points"], plain(images)["local_points"])
+
+
+@pytest.mark.parametrize("extra", [["model.dense_refine=0"], ["model.patch_embed=conv"]])
+def test_skip_refinement_needs_a_refinement_and_a_stem(extra: list[str]) -> None:
+    with pytest.raises(RecipeError, match="model.dense_skip: needs model.dense_refine > 0 and a convolutional"):
+        teacher_config("pi3", [*_TINY_PI3, "model.dense_skip=true", *extra])

@@ -29,3 +29,13 @@ def test_extra_convolutions_are_residual() -> None:
 def test_stem_needs_one_convolution() -> None:
     with pytest.raises(ValueError, match="at least one convolution"):
         ConvStem(14, 32, convs=0)
+
+
+def test_the_features_returned_are_those_the_patchify_reads() -> None:
+    torch.manual_seed(0)
+    stem = ConvStem(14, 32, width=8, convs=2)
+    x = torch.rand(2, 3, 28, 42, generator=torch.Generator().manual_seed(1))
+    tokens, features = stem(x, return_features=True)
+    assert features.shape == (2, 8, 14, 21)
+    torch.testing.assert_close(tokens, stem(x))
+    torch.testing.assert_close(tokens, stem.proj(features).flatten(2).transpose(1, 2))
