@@ -86,7 +86,7 @@ _PAN_MAX = {"vggt": 60.0, "pi3": 0.0}
 # Poses are learnt late, after the local geometry (pi3-s's relative poses start to fall only after about 2000 steps):
 # 4000 full-loss steps left both teachers' poses still improving (AUC@30 at 8 views 0.150 and 0.258 at 4000 steps).
 _TRAIN_STEPS = {"vggt": 6000, "pi3": 10000}
-# pi3-s sees 70 x 84 images (30 patches a frame, 48 at 84 x 112): 10000 steps take the hour that 7000 took at 84 x 112.
+# pi3-s sees 70 x 84 images (30 patches a frame, 48 at 84 x 112): 10000 steps take about the time 7000 took at 84 x 112.
 _IMAGE_SIZE = {"vggt": (84, 112), "pi3": (70, 84)}
 # Keys added after the first teachers were trained, with the value a configuration saved without them trained with.
 _PREDATED: dict[str, dict[str, Any]] = {"data": {"pan_min": 0.0, "pan_max": 0.0}, "camera_phase": {"steps": 0},
