@@ -224,11 +224,10 @@ class DinoVisionTransformer(nn.Module):
         nn.init.normal_(self.register_tokens, std=1e-6)
 
     def forward(self, x: Tensor, is_training: bool = False, return_stem: bool = False) -> dict[str, Tensor]:
-        """``return_stem`` (a `ConvStem` only): the output also holds its half-resolution maps, ``stem_features``."""
+        """``return_stem`` (a `ConvStem` only, as `Pi3` checks): the output also holds its half-resolution maps,
+        ``stem_features``."""
         stem = None
         if return_stem:
-            if not isinstance(self.patch_embed, ConvStem):
-                raise ValueError("return_stem needs a convolutional stem (patch_embed 'conv_stem' or 'conv_stem_pos')")
             x, stem = self.patch_embed(x, return_features=True)
         else:
             x = self.patch_embed(x)
@@ -380,15 +379,15 @@ class Pi3(nn.Module):
         point_hidden = self.point_decoder(hidden, xpos=pos).float()
         conf_hidden = self.conf_decoder(hidden, xpos=pos).float()
         camera_hidden = self.camera_decoder(hidden, xpos=pos).float()
-        flat = imgs.reshape(B * N, C, H, W)
-        if self.dense_skip:  # the refinement also reads the stem's half-resolution maps, upsampled to the pixels
+        guide = imgs.reshape(B * N, C, H, W)  # what a refined dense head sees beside its own channels
+        if self.dense_skip:  # the stem's half-resolution maps as well, upsampled to the pixels
             stem = F.interpolate(encoded["stem_features"], size=(H, W), mode="bilinear", align_corners=False)
-            flat = torch.cat([flat, stem.to(flat.dtype)], dim=1)  # (B*N, 3 + width, H, W)
-        ret = self.point_head([point_hidden[:, s:]], (H, W), images=flat).reshape(B, N, H, W, -1)
+            guide = torch.cat([guide, stem.to(guide.dtype)], dim=1)  # (B*N, 3 + width, H, W)
+        ret = self.point_head([point_hidden[:, s:]], (H, W), images=guide).reshape(B, N, H, W, -1)
         xy, z = ret.split([2, 1], dim=-1)
         z = torch.exp(z)
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = self.conf_head([conf_hidden[:, s:]], (H, W), images=flat).reshape(B, N, H, W, -1)
+        conf = self.conf_head([conf_hidden[:, s:]], (H, W), images=guide).reshape(B, N, H, W, -1)
         camera_poses = self.camera_head(camera_hidden[:, s:], patch_h, patch_w).reshape(B, N, 4, 4)
         homog = torch.cat([local_points, torch.ones_like(local_points[..., :1])], dim=-1)
         points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homog)[..., :3]
