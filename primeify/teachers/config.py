@@ -114,6 +114,8 @@ def _schema(backbone: str) -> dict[str, Any]:
         "train": {
             "steps": Field(int, _TRAIN_STEPS[backbone], minimum=1),
             "lr": Field(float, 1e-3, minimum=0.0),
+            # the camera head's own peak after the camera phase (None: ``lr``); its warm-up and cosine are ``lr``'s
+            "camera_lr": Field(float, None, minimum=0.0, nullable=True),
             "weight_decay": Field(float, 0.05, minimum=0.0),
             "warmup_steps": Field(int, 300, minimum=0),
             "max_grad_norm": Field(float, 1.0, minimum=0.0, nullable=True),
@@ -168,6 +170,9 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
     if (isinstance(phase["steps"], int) and phase["steps"] > 0 and isinstance(data["min_views"], int)
             and isinstance(phase["max_views"], int) and data["min_views"] > phase["max_views"]):
         errors.append(f"camera_phase.max_views: {phase['max_views']} is below data.min_views {data['min_views']}")
+    if isinstance(phase["steps"], int) and phase["steps"] > 0 and cfg["train"]["camera_lr"] == 0:
+        errors.append("train.camera_lr: 0 would freeze the camera head in the camera phase as well; give a rate above "
+                      "0, or camera_phase.steps=0")
     model = cfg["model"]
     if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
         errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")

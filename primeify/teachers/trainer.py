@@ -7,9 +7,9 @@ resumed from a checkpoint replays exactly what an uninterrupted one would have s
 linear warm-up and cosine decay. A ``camera_phase`` of P steps comes first: the camera loss alone
 (Pi3: with its local points, see ``_NOT_CAMERA``) on at most ``camera_phase.max_views`` views, with
 its own warm-up and cosine; at step P the optimizer starts afresh and every loss follows for
-``train.steps`` steps (P + ``train.steps`` in all). With ``loss.match`` > 0, the first
-``loss.match_heads`` heads of every global layer are also trained towards the true correspondences
-(`primeify.teachers.matching`).
+``train.steps`` steps (P + ``train.steps`` in all), the camera head's parameters at their own peak
+with ``train.camera_lr``. With ``loss.match`` > 0, the first ``loss.match_heads`` heads of every
+global layer are also trained towards the true correspondences (`primeify.teachers.matching`).
 Checkpoints (weights, optimizer, scheduler, RNG) are the
 distiller's atomic safetensors + JSON folders; ``log.jsonl`` gets one line per logged step, and with
 ``train.eval_every`` > 0 ``held_out.jsonl`` the held-out scores (`evaluate_teacher`) every that many steps.
@@ -47,6 +47,8 @@ _LOSSES = {"vggt": vggt_loss, "pi3": pi3_loss}
 # The loss weights that the camera phase sets to 0: every term but the camera's, and for Pi3 its local points', at
 # whose least-squares scale its translations are compared (untrained points would give that scale at random).
 _NOT_CAMERA = {"vggt": ("depth", "points", "match"), "pi3": ("conf", "match")}
+# The camera head's modules, which ``train.camera_lr`` trains at their own peak after the camera phase.
+_CAMERA_MODULES = {"vggt": ("camera_head",), "pi3": ("camera_decoder", "camera_head")}
 _KEYS = ("images", "depth", "world_points", "valid", "intrinsics", "extrinsics")
 
 
@@ -105,17 +107,32 @@ class TeacherTrainer:
                    for path in adapter.targets(model)]
         return AttentionTaps(modules, self.cfg["loss"]["match_heads"], adapter.special_tokens)
 
+    def _param_groups(self) -> list[dict[str, Any]]:
+        """One group at ``train.lr``; with ``train.camera_lr`` the camera head's parameters in a second at that peak."""
+        lr = self.cfg["train"]["camera_lr"]
+        if lr is None:
+            return [{"params": list(self.raw_model.parameters())}]
+        prefixes = tuple(f"{m}." for m in _CAMERA_MODULES[self.cfg["backbone"]])
+        named = list(self.raw_model.named_parameters())
+        return [{"params": [p for n, p in named if not n.startswith(prefixes)]},
+                {"params": [p for n, p in named if n.startswith(prefixes)], "lr": lr}]
+
     def _schedule(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
-        """Warm-up and cosine over the camera phase at its own peak, then again over ``train.steps`` at ``train.lr``."""
+        """Warm-up and cosine over the camera phase at its own peak, then again over ``train.steps`` at each group's
+        peak (``train.lr``, or ``train.camera_lr`` for the camera head's)."""
         t, phase = self.cfg["train"], self.cfg["camera_phase"]
         first = warmup_cosine_factor(phase["warmup_steps"], phase["steps"])
         rest = warmup_cosine_factor(t["warmup_steps"], t["steps"])
-        ratio = phase["lr"] / t["lr"] if t["lr"] else 0.0  # LambdaLR scales the optimizer's lr, train.lr
 
-        def factor(step: int) -> float:
-            return ratio * first(step) if step < phase["steps"] else rest(step - phase["steps"])
+        def factor_at(peak: float) -> Callable[[int], float]:
+            ratio = phase["lr"] / peak if peak else 0.0  # LambdaLR scales the group's own lr, its peak
 
-        return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+            def factor(step: int) -> float:
+                return ratio * first(step) if step < phase["steps"] else rest(step - phase["steps"])
+
+            return factor
+
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, [factor_at(g["lr"]) for g in optimizer.param_groups])
 
     def _score_held_out(self, step: int) -> None:
         """One line of ``held_out.jsonl``: the current weights on ``train.eval_scenes`` held-out scenes of
@@ -136,7 +153,7 @@ class TeacherTrainer:
 
         acc, t, phase = self.accelerator, self.cfg["train"], self.cfg["camera_phase"]
         params = list(self.raw_model.parameters())
-        optimizer = torch.optim.AdamW(params, lr=t["lr"], weight_decay=t["weight_decay"])
+        optimizer = torch.optim.AdamW(self._param_groups(), lr=t["lr"], weight_decay=t["weight_decay"])
         schedule = self._schedule(optimizer)
         camera_only = {**self.cfg["loss"], **dict.fromkeys(_NOT_CAMERA[self.cfg["backbone"]], 0.0)}
         steps = total_steps(self.cfg)

@@ -4,6 +4,7 @@ import json
 import math
 
 import pytest
+import torch
 from torch.testing import assert_close
 
 from primeify.distill.checkpoint import load_checkpoint
@@ -95,3 +96,31 @@ def test_the_phase_never_draws_more_views_than_the_data_allows(tmp_path):
     assert any(views_for_step(data, 0, s, 4) == 4 for s in range(8))  # uncapped, the phase would draw 4
     train(tmp_path, extra=capped)
     assert {r["views"] for r in log(tmp_path)[:8]} <= {2, 3}
+
+
+@pytest.mark.parametrize("backbone", ["vggt", "pi3"])
+def test_camera_lr_gives_the_camera_head_its_own_peak_after_the_phase(tmp_path, backbone):
+    train(tmp_path, backbone, extra=["train.camera_lr=2e-4"])
+    model = build_model(teacher_config(backbone, TINY))
+    names = [n for n, _ in model.named_parameters()]
+    camera = [n for n in names if n.split(".")[0] in ("camera_head", "camera_decoder")]
+    for step, peaks in ((2, (3e-4, 3e-4)), (6, (1e-3, 2e-4))):  # in the phase both at its peak, then each at its own
+        groups = load_checkpoint(tmp_path / f"checkpoint-{step}", 0)["optimizer"]["param_groups"]
+        assert [len(g["params"]) for g in groups] == [len(names) - len(camera), len(camera)]
+        s = step if step < 4 else step - 4
+        assert_close([g["lr"] for g in groups], [cosine(s, 2, 4, p) for p in peaks], rtol=1e-6, atol=1e-12)
+
+
+def test_camera_lr_at_the_rate_of_the_rest_trains_the_same_weights(tmp_path):
+    plain = train(tmp_path / "plain", "pi3", extra=["train.steps=2", "camera_phase.steps=1"])
+    split = train(tmp_path / "split", "pi3", extra=["train.steps=2", "camera_phase.steps=1", "train.camera_lr=1e-3"])
+    assert_close(split, plain, rtol=0, atol=0)
+    other = train(tmp_path / "other", "pi3", extra=["train.steps=2", "camera_phase.steps=1", "train.camera_lr=1e-4"])
+    head = [k for k in plain if k.startswith("camera_head.")]
+    assert head and not any(torch.equal(other[k], plain[k]) for k in head)
+
+
+def test_camera_lr_of_0_is_refused_with_a_camera_phase():
+    with pytest.raises(RecipeError, match="train.camera_lr: 0 would freeze the camera head"):
+        teacher_config("vggt", ["train.camera_lr=0"])
+    assert teacher_config("vggt", ["train.camera_lr=0", "camera_phase.steps=0"])["train"]["camera_lr"] == 0.0
