@@ -308,6 +308,8 @@ class SyntheticScenes(Dataset):
         seed: base seed (>= 0); item i renders from a generator seeded with (seed, i).
         fov, sweep, pan: ranges in degrees, see ``sample_cameras``.
         spheres, boxes: inclusive ranges of the object counts, see ``sample_scene``.
+        shuffle: the views in a random order along the arc instead of the orbit's (the first view, VGGT's
+            reference, then sits anywhere on it, as upstream's training samples frames around an anchor).
 
     Items are dicts: ``images``, ``depth``, ``world_points``, ``valid`` (see ``render``),
     ``intrinsics`` (S, 3, 3), ``extrinsics`` (S, 3, 4) and ``scene_id`` ("synthetic/<seed>/<i>").
@@ -316,12 +318,13 @@ class SyntheticScenes(Dataset):
     def __init__(self, num_scenes: int, views: int, height: int, width: int, seed: int = 0, *,
                  fov: tuple[float, float] = (50.0, 75.0), sweep: tuple[float, float] = (20.0, 90.0),
                  pan: tuple[float, float] = (0.0, 0.0), spheres: tuple[int, int] = (1, 3),
-                 boxes: tuple[int, int] = (1, 3)) -> None:
+                 boxes: tuple[int, int] = (1, 3), shuffle: bool = False) -> None:
         if num_scenes < 1 or views < 1 or height < 1 or width < 1:
             raise ValueError(f"num_scenes, views, height and width must be >= 1, "
                              f"got {num_scenes}, {views}, {height}, {width}")
         self.num_scenes, self.views, self.height, self.width, self.seed = num_scenes, views, height, width, seed
         self.fov, self.sweep, self.pan, self.spheres, self.boxes = fov, sweep, pan, spheres, boxes
+        self.shuffle = shuffle
 
     def __len__(self) -> int:
         return self.num_scenes
@@ -336,6 +339,8 @@ class SyntheticScenes(Dataset):
         scene = sample_scene(g, self.spheres, self.boxes)
         intrinsics, extrinsics = sample_cameras(g, self.views, self.height, self.width, self.fov, self.sweep,
                                                 self.pan)
+        if self.shuffle:
+            extrinsics = extrinsics[torch.randperm(self.views, generator=g)]
         out: dict[str, Any] = dict(render(scene, intrinsics, extrinsics, self.height, self.width))
         out.update(intrinsics=intrinsics, extrinsics=extrinsics, scene_id=f"synthetic/{self.seed}/{index}")
         return out

@@ -106,6 +106,7 @@ def _schema(backbone: str) -> dict[str, Any]:
             "max_views": Field(int, 10, minimum=2),
             "pan_min": Field(float, 0.0, minimum=0.0),  # how far the cameras' aim turns (degrees, SyntheticScenes)
             "pan_max": Field(float, _PAN_MAX[backbone], minimum=0.0),
+            "shuffle_views": Field(bool, False),  # training views in a random order along the arc (SyntheticScenes)
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
@@ -211,7 +212,7 @@ def dump_teacher_config(cfg: dict[str, Any], path: str | Path) -> None:
 def scene_options(data: dict[str, Any]) -> dict[str, Any]:
     """`SyntheticScenes` keyword arguments of a configuration's ``data`` section beyond the sizes and seed (a card
     written before the cameras' aim could turn has no pan: its teacher saw aims fixed at the centre)."""
-    return {"pan": (data.get("pan_min", 0.0), data.get("pan_max", 0.0))}
+    return {"pan": (data.get("pan_min", 0.0), data.get("pan_max", 0.0)), "shuffle": data.get("shuffle_views", False)}
 
 
 def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:

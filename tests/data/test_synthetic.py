@@ -169,3 +169,18 @@ def test_pan_turns_each_aim_about_the_vertical_and_the_whole_turn_is_the_drawn_o
     default = SyntheticScenes(1, 3, 28, 28)[0]["extrinsics"]
     assert torch.equal(default, SyntheticScenes(1, 3, 28, 28, pan=(0, 0))[0]["extrinsics"])  # aims at the centre
     assert not torch.equal(default, SyntheticScenes(1, 3, 28, 28, pan=(20, 60))[0]["extrinsics"])
+
+
+def test_shuffle_shows_the_same_views_of_the_same_scene_in_a_random_order():
+    ordered = [SyntheticScenes(3, 6, 28, 28, seed=2)[i] for i in range(3)]
+    shuffled = [SyntheticScenes(3, 6, 28, 28, seed=2, shuffle=True)[i] for i in range(3)]
+    moved = 0
+    for a, b in zip(ordered, shuffled):
+        # each shuffled view is one of the ordered ones, found by its camera, and shows what that camera sees
+        order = [int(((a["extrinsics"] - e).abs().amax(dim=(1, 2)) == 0).nonzero()) for e in b["extrinsics"]]
+        assert sorted(order) == list(range(6))
+        moved += order != list(range(6))
+        for key in ("images", "depth", "world_points", "valid", "intrinsics"):
+            torch.testing.assert_close(b[key], a[key][order], rtol=0, atol=1e-6)
+    assert moved == 3
+    assert torch.equal(shuffled[1]["images"], SyntheticScenes(3, 6, 28, 28, seed=2, shuffle=True)[1]["images"])

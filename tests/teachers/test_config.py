@@ -25,19 +25,22 @@ def test_every_problem_is_reported_at_once_with_the_closest_key():
     assert "data.pan_min: 70.0 is above data.pan_max 60.0" in errors
 
 
-def test_the_training_scenes_turn_the_aims_the_configuration_asks_for():
+def test_the_training_scenes_turn_the_aims_and_order_the_views_as_the_configuration_asks():
     import torch
 
     from primeify.teachers.config import scene_options
     from primeify.teachers.trainer import training_batch
 
     data = teacher_config("vggt", ["data.height=28", "data.width=28", "data.pan_min=20", "data.pan_max=60"])["data"]
-    assert scene_options(data) == {"pan": (20.0, 60.0)}
-    assert scene_options({"height": 28}) == {"pan": (0.0, 0.0)}  # a card from before the aims turned
+    assert scene_options(data) == {"pan": (20.0, 60.0), "shuffle": False}
+    assert scene_options({"height": 28}) == {"pan": (0.0, 0.0), "shuffle": False}  # a card from before either
     assert teacher_config("pi3")["data"]["pan_max"] == 0.0 < teacher_config("vggt")["data"]["pan_max"]  # as shipped
     panned = training_batch(data, 0, range(1))["extrinsics"]
     fixed = training_batch({**data, "pan_min": 0.0, "pan_max": 0.0}, 0, range(1))["extrinsics"]
     assert not torch.allclose(panned, fixed)
+    shuffled = training_batch({**data, "shuffle_views": True}, 0, range(1))["extrinsics"]
+    assert not torch.equal(shuffled, panned)
+    assert sorted(map(tuple, shuffled[0].flatten(1).tolist())) == sorted(map(tuple, panned[0].flatten(1).tolist()))
 
 
 def test_keys_of_the_other_architecture_are_refused():
@@ -59,8 +62,9 @@ def test_held_out_scenes_keep_the_default_cameras_whatever_the_training_drew():
     small = ["model.embed_dim=32", "model.num_heads=2", "model.depth=1", "data.height=28", "data.width=28"]
     model = build_model(teacher_config("vggt", small), seed=0)
     reports = [evaluate_teacher(get_adapter("vggt"), model, teacher_config("vggt", [*small, *pan])["data"], (3,), 1)
-               for pan in (["data.pan_min=0", "data.pan_max=0"], ["data.pan_min=20", "data.pan_max=60"])]
-    assert reports[0] == reports[1]
+               for pan in (["data.pan_min=0", "data.pan_max=0"], ["data.pan_min=20", "data.pan_max=60"],
+                           ["data.shuffle_views=true"])]
+    assert reports[0] == reports[1] == reports[2]
 
 
 def test_a_saved_configuration_keeps_what_it_trained_with_for_keys_it_predates(tmp_path):
