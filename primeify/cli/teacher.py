@@ -48,6 +48,9 @@ def run_show(args: argparse.Namespace) -> int:
           "with parts of the prediction swapped for the truth's (primeify/teachers/breakdown.py)")
     for key in BREAKDOWN:
         print(f"  {key:<22} {report[key]:.4f}")
+    print("by surface (pooled over the scenes): share of the pixels, AbsRel, share of the error")
+    for key, row in report["surfaces"].items():
+        print(f"  {key:<22} {row['pixels']:6.1%} {row['abs_rel']:7.4f} {row['error']:6.1%}")
     return 0
 
 

@@ -22,6 +22,8 @@ Conventions (the ones VGGT uses):
 - ``world_points`` (S, H, W, 3): the world point each pixel sees.
 - ``valid`` (S, H, W) bool: False where the ray leaves through the open ceiling and sees the sky;
   there ``depth`` and ``world_points`` are 0 and the image shows a sky gradient.
+- ``surface`` (S, H, W) uint8: which surface each pixel sees (the floor, a wall, the sky, an object:
+  ``SURFACE_FLOOR``, ``SURFACE_WALLS`` and ``SURFACE_OBJECTS`` name the ids), for scores per kind of surface.
 - ``images`` (S, 3, H, W) float32 in [0, 1]; every other float is float32 as well.
 
 Samples are deterministic: ``SyntheticScenes(..., seed)[i]`` draws from a torch.Generator seeded
@@ -39,10 +41,13 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-__all__ = ["Scene", "sample_scene", "sample_cameras", "render", "SyntheticScenes"]
+__all__ = ["Scene", "sample_scene", "sample_cameras", "render", "SyntheticScenes", "SURFACE_FLOOR", "SURFACE_WALLS",
+           "SURFACE_OBJECTS"]
 
 _WAVES = 4  # sinusoids per surface texture
-_ROOM_FACES = 6  # surface ids 0..5: x-, x+, floor, ceiling (open: sky), z-, z+
+_ROOM_FACES = 6  # surface ids 0..5: x-, x+, floor, ceiling (open: sky), z-, z+; then the spheres, then the boxes
+# `render`'s ``surface`` ids of the floor and the walls, and the first object's (every id from it up is one)
+SURFACE_FLOOR, SURFACE_WALLS, SURFACE_OBJECTS = 2, (0, 1, 4, 5), _ROOM_FACES
 
 
 @dataclass
@@ -238,8 +243,9 @@ def _texture(scene: Scene, surface: Tensor, points: Tensor, normals: Tensor) -> 
     return colour * shade[:, None]
 
 
-def _cast(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Colour (N, 3), z-depth (N,), world point (N, 3) and validity (N,) of rays from o (S, 1, 3) along d (S, P, 3).
+def _cast(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Colour (N, 3), z-depth (N,), world point (N, 3), validity (N,) and surface id (N,) of rays from o (S, 1, 3)
+    along d (S, P, 3).
 
     ``d`` has camera z = 1, so the hit distance along it is the z-depth; N = S * P.
     """
@@ -265,7 +271,7 @@ def _cast(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor, Tensor, T
     up = (d[:, 1] / d.norm(dim=-1)).clamp(0, 1)[:, None]
     sky = torch.lerp(torch.tensor([0.78, 0.86, 0.95]), torch.tensor([0.35, 0.55, 0.9]), up)
     colour = torch.where(valid[:, None], colour, sky).clamp(0, 1)
-    return colour, torch.where(valid, depth, 0.0), torch.where(valid[:, None], points, 0.0), valid
+    return colour, torch.where(valid, depth, 0.0), torch.where(valid[:, None], points, 0.0), valid, surface
 
 
 @torch.no_grad()
@@ -278,7 +284,9 @@ def render(scene: Scene, intrinsics: Tensor, extrinsics: Tensor, height: int, wi
         height, width: image size H, W.
 
     Returns:
-        ``images`` (S, 3, H, W), ``depth`` (S, H, W), ``world_points`` (S, H, W, 3), ``valid`` (S, H, W).
+        ``images`` (S, 3, H, W), ``depth`` (S, H, W), ``world_points`` (S, H, W, 3), ``valid`` (S, H, W) and
+        ``surface`` (S, H, W) uint8, what each pixel sees: `SURFACE_FLOOR`, one of `SURFACE_WALLS`, 3 for the sky,
+        `SURFACE_OBJECTS` and up an object.
     """
     S = extrinsics.shape[0]
     R, t = extrinsics[:, :, :3].float(), extrinsics[:, :, 3:].float()
@@ -289,12 +297,13 @@ def render(scene: Scene, intrinsics: Tensor, extrinsics: Tensor, height: int, wi
     o = -(R.transpose(1, 2) @ t).transpose(1, 2)  # (S, 1, 3) camera centres
     # One view at a time keeps the intermediates in cache: about 1.5x faster than all views at once.
     per_view = [_cast(scene, o[i:i + 1], d[i:i + 1]) for i in range(S)]
-    colour, depth, points, valid = (torch.cat(x) for x in zip(*per_view))
+    colour, depth, points, valid, surface = (torch.cat(x) for x in zip(*per_view))
     return {
         "images": colour.reshape(S, height, width, 3).permute(0, 3, 1, 2).contiguous(),  # (S, 3, H, W)
         "depth": depth.reshape(S, height, width),
         "world_points": points.reshape(S, height, width, 3),
         "valid": valid.reshape(S, height, width),
+        "surface": surface.reshape(S, height, width).to(torch.uint8),
     }
 
 
@@ -311,7 +320,7 @@ class SyntheticScenes(Dataset):
         shuffle: the views in a random order along the arc instead of the orbit's (the first view, VGGT's
             reference, then sits anywhere on it, as upstream's training samples frames around an anchor).
 
-    Items are dicts: ``images``, ``depth``, ``world_points``, ``valid`` (see ``render``),
+    Items are dicts: ``images``, ``depth``, ``world_points``, ``valid``, ``surface`` (see ``render``),
     ``intrinsics`` (S, 3, 3), ``extrinsics`` (S, 3, 4) and ``scene_id`` ("synthetic/<seed>/<i>").
     """
 

@@ -180,7 +180,27 @@ def test_shuffle_shows_the_same_views_of_the_same_scene_in_a_random_order():
         order = [int(((a["extrinsics"] - e).abs().amax(dim=(1, 2)) == 0).nonzero()) for e in b["extrinsics"]]
         assert sorted(order) == list(range(6))
         moved += order != list(range(6))
-        for key in ("images", "depth", "world_points", "valid", "intrinsics"):
+        for key in ("images", "depth", "world_points", "valid", "surface", "intrinsics"):
             torch.testing.assert_close(b[key], a[key][order], rtol=0, atol=1e-6)
     assert moved == 3
     assert torch.equal(shuffled[1]["images"], SyntheticScenes(3, 6, 28, 28, seed=2, shuffle=True)[1]["images"])
+
+
+def test_surface_ids_say_what_each_pixel_sees():
+    from primeify.data.synthetic import SURFACE_FLOOR, SURFACE_OBJECTS, SURFACE_WALLS
+
+    x = SyntheticScenes(1, 3, 28, 28, seed=4)[0]
+    scene = _scene_of(0, seed=4)
+    surface, points, valid = x["surface"].long(), x["world_points"], x["valid"]
+    assert x["surface"].dtype == torch.uint8 and surface.shape == valid.shape
+    assert torch.equal(surface == 3, ~valid)  # the sky
+    floor = surface == SURFACE_FLOOR
+    walls = (surface[..., None] == torch.tensor(SURFACE_WALLS)).any(-1)
+    objects = surface >= SURFACE_OBJECTS
+    assert floor.any() and walls.any() and objects.any()
+    assert torch.equal(floor | walls | objects, valid)
+    assert (points[floor][:, 1].abs() < 1e-4).all()  # on the plane y = 0
+    half = torch.stack([scene.room[0], scene.room[2]])  # a wall's point has |x| or |z| at the room's half extent
+    assert ((points[walls][:, [0, 2]].abs() - half).abs().amin(-1) < 1e-4).all()
+    inside = (points[objects][:, [0, 2]].abs() < half - 1e-3).all(-1) & (points[objects][:, 1] > 1e-4)
+    assert inside.all()
