@@ -113,6 +113,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "held_out_scenes": Field(int, 16, minimum=1),
         },
         "train": {
+            # a trained teacher folder of the same configuration to start from (None: ``seed``'s initialisation)
+            "init": Field(str, None, nullable=True),
             "steps": Field(int, _TRAIN_STEPS[backbone], minimum=1),
             "lr": Field(float, 1e-3, minimum=0.0),
             # the camera head's own peak after the camera phase (None: ``lr``); its warm-up and cosine are ``lr``'s
