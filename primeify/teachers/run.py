@@ -17,8 +17,8 @@ from typing import Any, cast
 
 import torch
 
-from ..runs import RunFolder, flatten, refuse_changes
 from ..errors import TeacherError
+from ..runs import RunFolder, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, read_card, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, saved_teacher_config, teacher_config
 
