@@ -33,6 +33,7 @@ _MODEL = {
         "camera_fl_act": Field(str, "exp", choices=("relu", "exp")),  # the field of view's activation
         "patch_embed": Field(str, "conv_stem_pos", choices=("conv", "conv_stem", "conv_stem_pos")),  # primeify.twins.stem
         "stem_convs": Field(int, 1, minimum=1),  # 3 x 3 convolutions of the stem at half resolution
+        "encoder_depth": Field(int, 0, minimum=0),  # DINOv2-style blocks over the stem's tokens (Pi3's encoder)
         "dense_refine": Field(int, 0, minimum=0),  # channels per pixel into primeify.twins.refine (0: linear heads)
         "camera_patch_mean": Field(bool, False),  # the camera head also reads the mean patch token
     },
@@ -231,8 +232,10 @@ def build_model(cfg: dict[str, Any], seed: int | None = None) -> nn.Module:
                     num_heads=m["num_heads"], patch_embed=m["patch_embed"], camera_heads=m["num_heads"],
                     camera_trunk_depth=m["camera_trunk_depth"], camera_fl_act=m["camera_fl_act"],
                     dense_refine=m["dense_refine"], camera_patch_mean=m["camera_patch_mean"],
-                    stem_convs=m["stem_convs"])
-        vggt.aggregator.checkpointing = False  # small enough to keep every activation: no recomputation
+                    stem_convs=m["stem_convs"], encoder_depth=m["encoder_depth"])
+        for module in (vggt.aggregator, vggt.aggregator.patch_embed):  # small enough to keep every activation
+            if hasattr(module, "checkpointing"):
+                setattr(module, "checkpointing", False)
         model: nn.Module = vggt
     else:
         from ..twins.pi3 import Pi3

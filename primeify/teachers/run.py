@@ -17,10 +17,10 @@ from typing import Any, cast
 
 import torch
 
-from ..errors import TeacherError
 from ..runs import RunFolder, flatten, refuse_changes
-from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, read_card, save_teacher
-from .config import build_model, dump_teacher_config, load_teacher_config, saved_teacher_config, teacher_config
+from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
+from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
+from .transfer import init_record, initial_weights
 
 __all__ = ["train_teacher", "describe_run", "describe_machine", "finish_teacher", "format_card", "EVAL_VIEWS"]
 
@@ -74,10 +74,14 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
     mode = folder.check(resume, overwrite)
     cfg = _resolve(backbone, folder, mode, overrides)
     fresh = not (mode == "resume" and folder.checkpoint() is not None)
-    # checked before the folder changes; on a resume the checkpoint holds the weights, the card still names the start
-    init = cfg["train"]["init"]
-    start = _initial_weights(cfg) if fresh and init else None
-    init_record = _init_record(init) if init else None
+    model = build_model(cfg, seed=cfg["train"]["seed"])
+    record = None
+    if cfg["train"]["init"]:  # checked before the folder changes, on a resume too: the card names the start
+        target = model.state_dict()
+        start = initial_weights(cfg, target)
+        record = init_record(cfg["train"]["init"], start, target)
+        if fresh:  # a resume's checkpoint holds the weights; a Pi3 trunk leaves VGGT's heads at the seed's
+            model.load_state_dict(start, strict=record["backbone"] == cfg["backbone"])
     processes = PartialState(cpu=not torch.cuda.is_available())
     if processes.is_main_process:  # every check has passed
         folder.prepare(mode, log)
@@ -86,9 +90,6 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
 
     from .trainer import TeacherTrainer
 
-    model = build_model(cfg, seed=cfg["train"]["seed"])
-    if start is not None:
-        model.load_state_dict(start)
     trainer = TeacherTrainer(model, cfg, folder.out / "train")
     try:
         summary = trainer.fit(resume=not fresh)
@@ -97,8 +98,8 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
         # the machine of the run's last segment (a resumed run may have begun on another one)
         training = {"command": describe_run(cfg), "seed": cfg["train"]["seed"], **summary,
                     "machine": describe_machine(trainer.accelerator.device)}
-        if init_record is not None:
-            training["init"] = init_record
+        if record is not None:
+            training["init"] = record
         card = finish_teacher(model, cfg, folder.out, training, log=log)
     except BaseException:
         if processes.is_main_process:
@@ -106,29 +107,6 @@ def train_teacher(backbone: str, out: str | Path, *, overrides: Sequence[str] = 
         raise
     folder.finished()
     return card
-
-
-def _initial_weights(cfg: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """The weights of ``train.init``, a teacher folder whose architecture is ``cfg``'s.
-
-    Raises:
-        TeacherError: the folder is not a sound teacher of this backbone, or its ``model`` section differs.
-    """
-    path = cfg["train"]["init"]
-    model, card = load_teacher(path, cfg["backbone"])
-    theirs = saved_teacher_config(card["config"], cfg["backbone"])["model"]
-    differ = [f"model.{k}: {theirs[k]!r} there, {v!r} here" for k, v in cfg["model"].items() if theirs.get(k) != v]
-    if differ:
-        raise TeacherError(f"train.init: {path} is a teacher of another architecture ({'; '.join(differ)}); start "
-                           "from a teacher of this model configuration, or give its model.* values")
-    return model.state_dict()
-
-
-def _init_record(path: str) -> dict[str, Any]:
-    """What a run started from, for its card: the folder, the teacher's name and its weights' SHA-256."""
-    card = read_card(path)
-    return {"path": path, "name": card.get("name"), "sha256": card["weights"]["sha256"],
-            "command": card.get("training", {}).get("command")}
 
 
 def finish_teacher(model: torch.nn.Module, cfg: dict[str, Any], out: Path, training: dict[str, Any],

@@ -20,9 +20,11 @@ Linear, there is no track head, and the twin adds ``depth``/``num_heads``/``patc
 that upstream ``VGGT`` hard-codes (``camera_fl_act`` is upstream ``CameraHead``'s ``fl_act``: "relu" there;
 the trained teacher takes "exp", as a field of view stuck below zero under a ReLU never recovers).
 ``patch_embed="conv_stem"`` is `primeify.twins.stem.ConvStem` (the teachers' stand-in for a pretrained
-encoder; ``stem_convs`` its convolutions), and ``Aggregator.checkpointing = False`` skips the activation
-recomputation in training. Options for training teachers, off by default: ``dense_refine`` (the dense heads end in
-`primeify.twins.refine.PixelRefine`) and ``camera_patch_mean`` (the camera head also reads the mean patch token).
+encoder; ``stem_convs`` its convolutions; with ``encoder_depth`` > 0 a DINOv2-style encoder of that many blocks
+runs over the stem's tokens, as upstream's encoder is a ViT, with the keys of Pi3's twin's ``encoder``), and
+``Aggregator.checkpointing = False`` skips the activation recomputation in training. Options for training
+teachers, off by default: ``dense_refine`` (the dense heads end in `primeify.twins.refine.PixelRefine`) and
+``camera_patch_mean`` (the camera head also reads the mean patch token).
 """
 
 from __future__ import annotations
@@ -203,32 +205,38 @@ class DinoVisionTransformer(nn.Module):
     """DINOv2-with-registers stand-in encoder; ``forward`` returns ``{"x_norm_patchtokens": ...}``."""
 
     def __init__(self, img_size: int, patch_size: int, embed_dim: int, depth: int, num_heads: int,
-                 num_register_tokens: int = 4) -> None:
+                 num_register_tokens: int = 4, stem: nn.Module | None = None) -> None:
+        """``stem``: a `ConvStem` in place of the patch embedding, the learned position embedding and the mask
+        token (the trained teachers' encoder, Pi3's twin's ``encoder`` key for key)."""
         super().__init__()
         self.patch_size = patch_size
-        self.patch_embed = PatchEmbed(img_size, patch_size, 3, embed_dim)
+        self.patch_embed: nn.Module = stem if stem is not None else PatchEmbed(img_size, patch_size, 3, embed_dim)
         grid = img_size // patch_size
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
-        self.pos_embed = nn.Parameter(torch.randn(1, grid * grid + 1, embed_dim) * 0.02)
+        self.pos_embed = (nn.Parameter(torch.randn(1, grid * grid + 1, embed_dim) * 0.02) if stem is None
+                          else None)
         self.register_tokens = nn.Parameter(torch.randn(1, num_register_tokens, embed_dim) * 1e-6)
         self.blocks = nn.ModuleList(Block(embed_dim, num_heads, init_values=1.0, attn_class=MemEffAttention,
                                           norm_eps=1e-6) for _ in range(depth))
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
-        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))
+        if stem is None:
+            self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))
         self.checkpointing = True
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         h, w = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         tokens = self.patch_embed(x)
-        m = int(math.sqrt(self.pos_embed.shape[1] - 1))
-        grid = self.pos_embed[:, 1:]
-        if (h, w) != (m, m):  # bicubic, antialiased, to the exact grid size (VGGT's encoder settings)
-            grid = grid.float().reshape(1, m, m, -1).permute(0, 3, 1, 2)
-            grid = F.interpolate(grid, size=(h, w), mode="bicubic", antialias=True).flatten(2).transpose(1, 2)
-        tokens = tokens + grid.to(tokens.dtype)
+        cls: Tensor = self.cls_token
+        if self.pos_embed is not None:
+            m = int(math.sqrt(self.pos_embed.shape[1] - 1))
+            grid = self.pos_embed[:, 1:]
+            if (h, w) != (m, m):  # bicubic, antialiased, to the exact grid size (VGGT's encoder settings)
+                grid = grid.float().reshape(1, m, m, -1).permute(0, 3, 1, 2)
+                grid = F.interpolate(grid, size=(h, w), mode="bicubic", antialias=True).flatten(2).transpose(1, 2)
+            tokens = tokens + grid.to(tokens.dtype)
+            cls = cls + self.pos_embed[:, :1]
         n = tokens.shape[0]
-        tokens = torch.cat([(self.cls_token + self.pos_embed[:, :1]).expand(n, -1, -1),
-                            self.register_tokens.expand(n, -1, -1), tokens], dim=1)
+        tokens = torch.cat([cls.expand(n, -1, -1), self.register_tokens.expand(n, -1, -1), tokens], dim=1)
         for blk in self.blocks:
             tokens = checkpoint(blk, tokens, use_reentrant=False) if self.training and self.checkpointing else blk(tokens)
         return {"x_norm_patchtokens": self.norm(tokens)[:, 1 + self.register_tokens.shape[1]:]}
@@ -252,11 +260,16 @@ class Aggregator(nn.Module):
                  qkv_bias: bool = True, proj_bias: bool = True, ffn_bias: bool = True,
                  patch_embed: str = "dinov2_vitl14_reg", aa_order: Sequence[str] = ("frame", "global"),
                  aa_block_size: int = 1, qk_norm: bool = True, rope_freq: int = 100,
-                 init_values: float = 0.01, stem_convs: int = 1) -> None:
+                 init_values: float = 0.01, stem_convs: int = 1, encoder_depth: int = 0) -> None:
         super().__init__()
+        if encoder_depth and not patch_embed.startswith("conv_stem"):
+            raise ValueError(f"encoder_depth={encoder_depth} puts blocks over a convolutional stem; patch_embed "
+                             f"{patch_embed!r} is not one (use 'conv_stem' or 'conv_stem_pos')")
         if patch_embed.startswith("conv_stem"):  # the trained teachers' encoder (`primeify.twins.stem`)
-            self.patch_embed: nn.Module = ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos",
-                                                   convs=stem_convs)
+            stem = ConvStem(patch_size, embed_dim, pos_embed=patch_embed == "conv_stem_pos", convs=stem_convs)
+            self.patch_embed: nn.Module = (DinoVisionTransformer(img_size, patch_size, embed_dim, encoder_depth,
+                                                                 num_heads, num_register_tokens, stem=stem)
+                                           if encoder_depth else stem)
         elif "conv" in patch_embed:
             self.patch_embed = PatchEmbed(img_size, patch_size, 3, embed_dim)
         elif patch_embed in _DINO_DIMS:
@@ -417,12 +430,13 @@ class VGGT(nn.Module):
                  enable_track: bool = False, *, depth: int = 24, num_heads: int = 16,
                  patch_embed: str = "dinov2_vitl14_reg", camera_heads: int = 16, camera_trunk_depth: int = 4,
                  camera_fl_act: str = "relu", intermediate_layer_idx: Sequence[int] | None = None,
-                 dense_refine: int = 0, camera_patch_mean: bool = False, stem_convs: int = 1) -> None:
+                 dense_refine: int = 0, camera_patch_mean: bool = False, stem_convs: int = 1,
+                 encoder_depth: int = 0) -> None:
         super().__init__()
         if enable_track:
             raise NotImplementedError("the VGGT twin has no track head; pass enable_track=False")
         self.aggregator = Aggregator(img_size, patch_size, embed_dim, depth, num_heads, patch_embed=patch_embed,
-                                     stem_convs=stem_convs)
+                                     stem_convs=stem_convs, encoder_depth=encoder_depth)
         layers = intermediate_layer_idx or ((4, 11, 17, 23) if depth == 24 else
                                             [max(0, int(depth * f) - 1) for f in (0.25, 0.5, 0.75, 1.0)])
         dim2 = 2 * embed_dim

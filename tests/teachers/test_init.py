@@ -45,8 +45,10 @@ def test_a_run_at_lr_0_from_a_teacher_keeps_its_weights_and_names_it(first, tmp_
     key = "aggregator.global_blocks.0.attn.qkv.weight"
     assert (load_file(seeded / "model.safetensors")[key] - load_file(out / "model.safetensors")[key]).abs().max() > 1e-3
     card, before = (json.loads((d / "card.json").read_text()) for d in (out, first))
-    assert card["training"]["init"] == {"path": str(first), "name": "vggt-s", "sha256": before["weights"]["sha256"],
-                                        "command": before["training"]["command"]}
+    tensors = len(before["weights"]["tensors"])
+    assert card["training"]["init"] == {"path": str(first), "name": "vggt-s", "backbone": "vggt",
+                                        "sha256": before["weights"]["sha256"], "command": before["training"]["command"],
+                                        "tensors": f"{tensors} of {tensors}"}
     assert f"train.init={first}" in card["training"]["command"]  # the command reproduces the run from that teacher
 
 
