@@ -114,7 +114,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "held_out_scenes": Field(int, 16, minimum=1),
         },
         "train": {
-            # a trained teacher folder of the same configuration to start from (None: ``seed``'s initialisation)
+            # a trained teacher folder to start from (None: ``seed``'s initialisation): one of this configuration gives
+            # every tensor, a pi3 one a vggt run its trunk (`primeify.teachers.transfer`)
             "init": Field(str, None, nullable=True),
             "steps": Field(int, _TRAIN_STEPS[backbone], minimum=1),
             "lr": Field(float, 1e-3, minimum=0.0),
@@ -180,6 +181,9 @@ def teacher_config(backbone: str, overrides: Sequence[str] = (), raw: dict[str, 
     model = cfg["model"]
     if isinstance(model["embed_dim"], int) and isinstance(model["num_heads"], int) and model["embed_dim"] % model["num_heads"]:
         errors.append(f"model.num_heads: embed_dim {model['embed_dim']} is not divisible by {model['num_heads']} heads")
+    if model.get("encoder_depth") and model["patch_embed"] == "conv":
+        errors.append(f"model.encoder_depth: {model['encoder_depth']} blocks go over a convolutional stem; give "
+                      "model.patch_embed=conv_stem or conv_stem_pos (got 'conv')")
     if model.get("dense_skip") and (model["dense_refine"] == 0 or model["patch_embed"] == "conv"):
         errors.append("model.dense_skip: needs model.dense_refine > 0 and a convolutional model.patch_embed "
                       f"(got {model['dense_refine']} and {model['patch_embed']!r})")

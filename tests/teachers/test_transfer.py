@@ -5,6 +5,7 @@ import torch
 from torch.testing import assert_close
 
 from primeify.errors import TeacherError
+from primeify.recipe import RecipeError
 from primeify.teachers.card import save_teacher
 from primeify.teachers.config import build_model, teacher_config
 from primeify.teachers.transfer import initial_weights, pi3_to_vggt
@@ -67,3 +68,9 @@ def test_a_vggt_teacher_cannot_start_a_pi3_one(tmp_path):
     pi3_cfg["train"]["init"] = str(folder)
     with pytest.raises(TeacherError, match="holds a vggt teacher .* cannot start a pi3 one"):
         initial_weights(pi3_cfg, build_model(pi3_cfg).state_dict())
+
+
+def test_an_encoder_without_a_convolutional_stem_is_refused():
+    with pytest.raises(RecipeError, match="model.encoder_depth: 2 blocks go over a convolutional stem; give "
+                                          "model.patch_embed=conv_stem or conv_stem_pos"):
+        teacher_config("vggt", ["model.encoder_depth=2", "model.patch_embed=conv"])
