@@ -111,7 +111,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "batch_size": Field(int, 2, minimum=1),
             "seed": Field(int, 0, minimum=0),  # training scenes: SyntheticScenes(seed=0), index = step * batch + i
             "held_out_seed": Field(int, 1, minimum=0),  # a different seed: scene-disjoint from training
-            "held_out_scenes": Field(int, 16, minimum=1),
+            # 64: a scene's AbsRel varies by about 0.05 around the mean, so 16 scenes left it uncertain by +-0.013
+            "held_out_scenes": Field(int, 64, minimum=1),
         },
         "train": {
             # a trained teacher folder to start from (None: ``seed``'s initialisation): one of this configuration gives

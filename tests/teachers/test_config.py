@@ -44,8 +44,8 @@ def test_the_training_scenes_turn_the_aims_and_order_the_views_as_the_configurat
 
 
 def test_keys_of_the_other_architecture_are_refused():
-    with pytest.raises(RecipeError, match="model.encoder_depth: unknown key"):
-        teacher_config("vggt", ["model.encoder_depth=2"])
+    with pytest.raises(RecipeError, match="model.head_dim: unknown key"):
+        teacher_config("vggt", ["model.head_dim=96"])
 
 
 def test_a_conflicting_backbone_is_an_error_not_an_override():
