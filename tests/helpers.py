@@ -125,3 +125,21 @@ def slow_routing_on_a_fake_clock(monkeypatch, seconds: float = 0.05) -> None:
 
     monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=perf_counter))
     monkeypatch.setattr(PrimeAttention, "_routed", slow_routed)
+
+
+def kill_at_checkpoint(command: list[str], out, step: int, timeout: float = 300) -> None:
+    """Run ``command`` (a training that writes ``out/train/checkpoint-<step>/``) and SIGKILL it once that checkpoint
+    is complete: the crash a resume must survive."""
+    import os
+    import signal
+    import subprocess
+    import time
+    from pathlib import Path
+
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + timeout
+    while not (Path(out) / "train" / f"checkpoint-{step}" / "trainer_state.json").exists():
+        assert proc.poll() is None and time.time() < deadline, "the run ended before its checkpoint"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()

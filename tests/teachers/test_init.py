@@ -1,13 +1,10 @@
 """`train.init`: a teacher run that starts from another trained teacher's weights instead of its seed's."""
 
 import json
-import os
-import signal
-import subprocess
 import sys
-import time
 
 import pytest
+from helpers import kill_at_checkpoint
 from safetensors.torch import load_file
 from torch.testing import assert_close
 
@@ -80,14 +77,7 @@ def test_resume_after_sigkill_from_a_teacher_gives_the_same_weights(first, tmp_p
     reference = tmp_path / "whole"
     assert main([*run[:4], "--out", str(reference), *run[4:]]) == 0
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "primeify", *run[:4], "--out", str(out), *run[4:]],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while not (out / "train" / "checkpoint-4" / "trainer_state.json").exists():
-        assert proc.poll() is None and time.time() < deadline, "the run ended before its checkpoint"
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_at_checkpoint([sys.executable, "-m", "primeify", *run[:4], "--out", str(out), *run[4:]], out, 4)
     assert main([*run[:4], "--out", str(out), "--resume"]) == 0
     assert (out / "model.safetensors").read_bytes() == (reference / "model.safetensors").read_bytes()
     assert json.loads((out / "card.json").read_text())["training"]["init"]["path"] == str(first)

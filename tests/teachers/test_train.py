@@ -2,14 +2,12 @@
 
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from helpers import kill_at_checkpoint
 from safetensors.torch import load_file
 from torch.testing import assert_close
 
@@ -62,14 +60,7 @@ def test_a_run_writes_weights_card_config_and_log(reference):
 
 def test_resume_after_sigkill_gives_the_same_weights_and_logs_each_step_once(reference, tmp_path):
     out = tmp_path / "killed"
-    proc = subprocess.Popen([*COMMAND, "--out", str(out), *TINY, "train.steps=24"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while not (out / "train" / "checkpoint-4" / "trainer_state.json").exists():
-        assert proc.poll() is None and time.time() < deadline, "the run ended before its checkpoint"
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_at_checkpoint([*COMMAND, "--out", str(out), *TINY, "train.steps=24"], out, 4)
     assert not (out / "model.safetensors").exists()
     train(out, "--resume")  # the saved configuration, no overrides needed
     assert_same(final_weights(out, 24), final_weights(reference[0], 24))
