@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -130,12 +135,6 @@ def slow_routing_on_a_fake_clock(monkeypatch, seconds: float = 0.05) -> None:
 def kill_at_checkpoint(command: list[str], out, step: int, timeout: float = 300) -> None:
     """Run ``command`` (a training that writes ``out/train/checkpoint-<step>/``) and SIGKILL it once that checkpoint
     is complete: the crash a resume must survive."""
-    import os
-    import signal
-    import subprocess
-    import time
-    from pathlib import Path
-
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + timeout
     while not (Path(out) / "train" / f"checkpoint-{step}" / "trainer_state.json").exists():
