@@ -115,8 +115,8 @@ def _schema(backbone: str) -> dict[str, Any]:
             "held_out_scenes": Field(int, 64, minimum=1),
         },
         "train": {
-            # a trained teacher folder to start from (None: ``seed``'s initialisation): one of this configuration gives
-            # every tensor, a pi3 one a vggt run its trunk (`primeify.teachers.transfer`)
+            # a trained teacher to start from, a folder or a shipped teacher's name (None: ``seed``'s initialisation): one
+            # of this configuration gives every tensor, a pi3 one a vggt run its trunk (`primeify.teachers.transfer`)
             "init": Field(str, None, nullable=True),
             "steps": Field(int, _TRAIN_STEPS[backbone], minimum=1),
             "lr": Field(float, 1e-3, minimum=0.0),

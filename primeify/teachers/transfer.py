@@ -12,15 +12,16 @@ and pi3-s is a trunk that already compares views.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from torch import Tensor
 
 from ..errors import TeacherError
-from .card import load_teacher, read_card
-from .config import saved_teacher_config
+from .card import is_teacher_dir, load_teacher, read_card, shipped_teacher_dir
+from .config import TEACHER_NAMES, saved_teacher_config
 
-__all__ = ["pi3_to_vggt", "initial_weights", "init_record"]
+__all__ = ["pi3_to_vggt", "init_folder", "initial_weights", "init_record"]
 
 # The model keys that must agree for a Pi3 trunk to fit a VGGT aggregator.
 _TRUNK_KEYS = ("embed_dim", "num_heads", "depth", "encoder_depth", "stem_convs", "patch_embed")
@@ -42,6 +43,24 @@ def pi3_to_vggt(state: dict[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
+def init_folder(value: str) -> Path:
+    """The teacher folder ``train.init`` names: a folder with a card, or a shipped teacher's name (``pi3-s``).
+
+    Raises:
+        TeacherError: ``value`` is neither (the shipped names listed).
+    """
+    if is_teacher_dir(value):
+        return Path(value)
+    folder = {name: shipped_teacher_dir(b) for b, name in TEACHER_NAMES.items()}.get(value)
+    if folder is not None:
+        return folder
+    if Path(value).exists() or "/" in value:
+        read_card(value)  # raises, saying what the folder lacks
+    shipped = ", ".join(n for b, n in TEACHER_NAMES.items() if shipped_teacher_dir(b) is not None)
+    raise TeacherError(f"train.init: {value!r} is neither a teacher folder nor the name of a shipped teacher "
+                       f"({shipped}); give a folder with a card.json, or one of those names")
+
+
 def initial_weights(cfg: dict[str, Any], target: dict[str, Tensor]) -> dict[str, Tensor]:
     """The tensors of ``train.init`` for a model of ``cfg`` whose state dict is ``target``: all of them from a teacher
     of the same configuration, the trunk from a Pi3 teacher for VGGT.
@@ -50,7 +69,7 @@ def initial_weights(cfg: dict[str, Any], target: dict[str, Tensor]) -> dict[str,
         TeacherError: the folder is not a sound teacher, its backbone cannot start this one, or its architecture
             differs (each differing ``model.*`` key named, with both values).
     """
-    path, backbone = cfg["train"]["init"], cfg["backbone"]
+    path, backbone = init_folder(cfg["train"]["init"]), cfg["backbone"]
     card = read_card(path)
     source = card["backbone"]
     if source != backbone and (source, backbone) != ("pi3", "vggt"):
@@ -73,8 +92,8 @@ def initial_weights(cfg: dict[str, Any], target: dict[str, Tensor]) -> dict[str,
 
 
 def init_record(path: str, weights: dict[str, Tensor], target: dict[str, Tensor]) -> dict[str, Any]:
-    """What a run started from, for its card: the folder, the teacher's name, backbone, weights' SHA-256 and command,
-    and how many of the model's tensors it gave."""
-    card = read_card(path)
+    """What a run started from, for its card: the folder or shipped name as given, the teacher's name, backbone,
+    weights' SHA-256 and command, and how many of the model's tensors it gave."""
+    card = read_card(init_folder(path))
     return {"path": path, "name": card.get("name"), "backbone": card["backbone"], "sha256": card["weights"]["sha256"],
             "command": card.get("training", {}).get("command"), "tensors": f"{len(weights)} of {len(target)}"}

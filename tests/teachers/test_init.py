@@ -72,6 +72,17 @@ def test_a_teacher_of_another_architecture_or_backbone_is_refused_before_anythin
     assert "not a primeify teacher folder" in capsys.readouterr().err and not out.exists()
 
 
+def test_a_shipped_teacher_s_name_starts_a_run_from_it(tmp_path, capsys):
+    out = tmp_path / "run"
+    # pi3-s is found by its name: the tiny model does not fit it, and is refused naming pi3-s's architecture
+    assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), *TINY, "train.init=pi3-s"]) == 2
+    assert "model.embed_dim: 192 there, 32 here" in capsys.readouterr().err and not out.exists()
+    assert main(["teacher", "train", "--backbone", "vggt", "--out", str(out), *TINY, "train.init=pi3-xl"]) == 2
+    err = capsys.readouterr().err
+    assert "'pi3-xl' is neither a teacher folder nor the name of a shipped teacher (vggt-s, pi3-s)" in err
+    assert not out.exists()
+
+
 def test_resume_after_sigkill_from_a_teacher_gives_the_same_weights(first, tmp_path):
     run = ["teacher", "train", "--backbone", "vggt", *TINY, "train.steps=16", f"train.init={first}"]
     reference = tmp_path / "whole"

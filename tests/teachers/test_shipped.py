@@ -40,14 +40,18 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_the_card_s_command_trains_the_shipped_teacher_from_the_default_one(backbone):
     # the card's command gives its configuration; `primeify teacher train --backbone B` with no overrides trains the
-    # shipped teacher, or the teacher its run started from (train.init)
+    # shipped teacher, or the teacher its run started from (train.init): that default run, or a shipped teacher
     card = read_card(shipped_teacher_dir(backbone))
     command, init = card["training"]["command"], card["training"].get("init")
     prefix = f"primeify teacher train --backbone {backbone} --out DIR"
     assert command.startswith(prefix) and (init is None) == (command == prefix)
     assert saved_teacher_config(card["config"]) == teacher_config(backbone, command.removeprefix(prefix).split())
     if init is not None:
-        assert init["command"] == prefix and init["backbone"] == backbone and len(init["sha256"]) == 64
+        start = read_card(shipped_teacher_dir(init["backbone"]))
+        if init["sha256"] == start["weights"]["sha256"]:  # a shipped teacher, whose own card goes on with the chain
+            assert f"train.init={start['name']}" in command and init["command"] == start["training"]["command"]
+        else:
+            assert init["command"] == prefix and init["backbone"] == backbone and len(init["sha256"]) == 64
 
 
 def test_held_out_scenes_are_not_training_scenes():
