@@ -93,7 +93,12 @@ def initial_weights(cfg: dict[str, Any], target: dict[str, Tensor]) -> dict[str,
 
 def init_record(path: str, weights: dict[str, Tensor], target: dict[str, Tensor]) -> dict[str, Any]:
     """What a run started from, for its card: the folder or shipped name as given, the teacher's name, backbone,
-    weights' SHA-256 and command, and how many of the model's tensors it gave."""
+    weights' SHA-256 and command, how many of the model's tensors it gave, and what that teacher started from in turn
+    (``init``, when it did: the card holds the whole chain of commands)."""
     card = read_card(init_folder(path))
-    return {"path": path, "name": card.get("name"), "backbone": card["backbone"], "sha256": card["weights"]["sha256"],
-            "command": card.get("training", {}).get("command"), "tensors": f"{len(weights)} of {len(target)}"}
+    training = card.get("training", {})
+    record = {"path": path, "name": card.get("name"), "backbone": card["backbone"], "sha256": card["weights"]["sha256"],
+              "command": training.get("command"), "tensors": f"{len(weights)} of {len(target)}"}
+    if training.get("init"):
+        record["init"] = training["init"]
+    return record

@@ -47,6 +47,10 @@ def test_a_run_at_lr_0_from_a_teacher_keeps_its_weights_and_names_it(first, tmp_
                                         "sha256": before["weights"]["sha256"], "command": before["training"]["command"],
                                         "tensors": f"{tensors} of {tensors}"}
     assert f"train.init={first}" in card["training"]["command"]  # the command reproduces the run from that teacher
+    third = tmp_path / "third"  # a run from that second teacher holds the whole chain
+    train(third, "train.steps=2", "train.lr=0", f"train.init={out}")
+    chain = json.loads((third / "card.json").read_text())["training"]["init"]
+    assert chain["path"] == str(out) and chain["init"] == card["training"]["init"]
 
 
 def test_training_from_a_teacher_moves_on_from_its_weights(first, tmp_path):

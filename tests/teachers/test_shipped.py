@@ -39,19 +39,25 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
 
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_the_card_s_command_trains_the_shipped_teacher_from_the_default_one(backbone):
-    # the card's command gives its configuration; `primeify teacher train --backbone B` with no overrides trains the
-    # shipped teacher, or the teacher its run started from (train.init): that default run, or a shipped teacher
+    # the card's command gives its configuration; its chain of train.init records (each teacher's command, backbone
+    # and SHA-256) ends at `primeify teacher train --backbone B` with no overrides, or at a shipped teacher's card
     card = read_card(shipped_teacher_dir(backbone))
-    command, init = card["training"]["command"], card["training"].get("init")
+    link, source = card["training"], backbone
     prefix = f"primeify teacher train --backbone {backbone} --out DIR"
-    assert command.startswith(prefix) and (init is None) == (command == prefix)
-    assert saved_teacher_config(card["config"]) == teacher_config(backbone, command.removeprefix(prefix).split())
-    if init is not None:
-        start = read_card(shipped_teacher_dir(init["backbone"]))
-        if init["sha256"] == start["weights"]["sha256"]:  # a shipped teacher, whose own card goes on with the chain
-            assert f"train.init={start['name']}" in command and init["command"] == start["training"]["command"]
-        else:
-            assert init["command"] == prefix and init["backbone"] == backbone and len(init["sha256"]) == 64
+    assert saved_teacher_config(card["config"]) == teacher_config(backbone, link["command"].removeprefix(prefix).split())
+    while True:
+        command, init = link["command"], link.get("init")
+        prefix = f"primeify teacher train --backbone {source} --out DIR"
+        assert command.startswith(prefix) and (init is None) == (command == prefix)
+        teacher_config(source, command.removeprefix(prefix).split())  # every command of the chain is valid
+        if init is None:
+            break
+        assert f"train.init={init['path']}" in command and len(init["sha256"]) == 64
+        shipped = read_card(shipped_teacher_dir(init["backbone"]))
+        if init["sha256"] == shipped["weights"]["sha256"]:  # a shipped teacher: its own card goes on with the chain
+            assert init["command"] == shipped["training"]["command"]
+            break
+        link, source = init, init["backbone"]
 
 
 def test_held_out_scenes_are_not_training_scenes():
