@@ -10,8 +10,6 @@ from primeify.teachers import evaluate_teacher, load_teacher, pretrained, read_c
 from primeify.teachers.config import saved_teacher_config
 
 BACKBONES = ["vggt", "pi3"]
-POSE_FLOOR_REACHED = {"pi3"}
-DEPTH_FLOOR_REACHED = {"pi3"}
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
@@ -28,12 +26,8 @@ def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     # it does geometry, better than the trivial baselines on every metric ...
     assert teacher["abs_rel_seq"] <= 0.85 * baseline["abs_rel_seq"] and teacher["delta_seq"] >= 1.3 * baseline["delta_seq"]
     assert teacher["auc@30"] >= 0.05 and baseline["auc@30"] == 0.0 and teacher["cd"] <= 0.6 * baseline["cd"]
-    # ... and at the floors it reaches of those the teachers are meant to: AUC@30 >= 0.40 and AbsRel at most a third
-    # of the baseline's (pi3-s both, vggt-s neither yet: see the README's table)
-    if backbone in POSE_FLOOR_REACHED:
-        assert teacher["auc@30"] >= 0.40
-    if backbone in DEPTH_FLOOR_REACHED:
-        assert teacher["abs_rel_seq"] <= baseline["abs_rel_seq"] / 3
+    # ... and at the floors the teachers are meant to reach: AUC@30 >= 0.40 and AbsRel at most a third of the baseline's
+    assert teacher["auc@30"] >= 0.40 and teacher["abs_rel_seq"] <= baseline["abs_rel_seq"] / 3
     assert card["attention"]["selective_share"] > 0.1  # the router has heads to find
 
 
