@@ -51,14 +51,13 @@ def init_folder(value: str) -> Path:
     """
     if is_teacher_dir(value):
         return Path(value)
-    folder = {name: shipped_teacher_dir(b) for b, name in TEACHER_NAMES.items()}.get(value)
-    if folder is not None:
-        return folder
+    shipped = {name: folder for b, name in TEACHER_NAMES.items() if (folder := shipped_teacher_dir(b)) is not None}
+    if value in shipped:
+        return shipped[value]
     if Path(value).exists() or "/" in value:
         read_card(value)  # raises, saying what the folder lacks
-    shipped = ", ".join(n for b, n in TEACHER_NAMES.items() if shipped_teacher_dir(b) is not None)
     raise TeacherError(f"train.init: {value!r} is neither a teacher folder nor the name of a shipped teacher "
-                       f"({shipped}); give a folder with a card.json, or one of those names")
+                       f"({', '.join(shipped)}); give a folder with a card.json, or one of those names")
 
 
 def initial_weights(cfg: dict[str, Any], target: dict[str, Tensor]) -> dict[str, Tensor]:
