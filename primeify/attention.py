@@ -38,10 +38,11 @@ from .policy import (
 from .router import HeadRouter
 from .spec import AttentionSpec
 from .surrogate import SurrogateAttention
+from .tuned import TunedProjections
 
 __all__ = ["PrimeAttention", "every_pair"]
 
-_OWN_CHILDREN = ("base", "router", "surrogate")
+_OWN_CHILDREN = ("base", "router", "surrogate", "tuned")
 
 
 class PrimeAttention(PassThrough):
@@ -72,9 +73,14 @@ class PrimeAttention(PassThrough):
         self.router = HeadRouter(num_heads, head_dim, c.router_hidden, c.query)
         self.surrogate = SurrogateAttention(num_heads, head_dim, c.surrogate_hidden, c.dropout, c.context, c.residual,
                                             c.surrogate)
+        # The routed path's own projections, when distillation tunes them: ``base`` stays the original.
+        self.tuned = TunedProjections(base) if c.tuned_projections else None
+        # Float32 whatever the base dtype, as peft keeps its adapters: bfloat16 AdamW updates of these small
+        # weights would round away, and the modules cast their inputs (the router's softmaxes run in float32).
         weight = cast(nn.Linear, base.qkv).weight  # spec.check: an nn.Linear
-        self.router.to(device=weight.device, dtype=weight.dtype)
-        self.surrogate.to(device=weight.device, dtype=weight.dtype)
+        for module in (self.router, self.surrogate, self.tuned):
+            if module is not None:
+                module.to(device=weight.device)
         self.policy: Policy = ExactPolicy()
         self.static_plan: StaticPolicy | None = None  # this layer's static plan, if it has one (`set_static_plan`)
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
@@ -155,12 +161,12 @@ class PrimeAttention(PassThrough):
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
             if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
-                q, k, _ = self.spec.qkv(self.base, x, call)  # (B, H, N, d)
+                q, k, _ = self.spec.qkv(self.routed_base, x, call)  # (B, H, N, d)
                 s = self._saliency(self.router(q, k)[1], N)  # (B, H)
             self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
             return self.base(*args, **kwargs)  # the original module itself: exact means exact
         self.spec.check_routable(call, self.path)
-        q, k, v = self.spec.qkv(self.base, x, call)  # (B, H, N, d) each
+        q, k, v = self.spec.qkv(self.routed_base, x, call)  # (B, H, N, d) each
         mask = self.spec.mask(call)
         if isinstance(self.policy, StaticPolicy):  # a frozen plan: no routing decision, no saliency
             self._check_routable(mask)
@@ -186,10 +192,16 @@ class PrimeAttention(PassThrough):
                 modes = self.policy.assign(s, self.thresholds)
             else:
                 modes = (self.policy.assign(s, self.thresholds) if isinstance(self.policy, RoutedPolicy)
-                         else self.policy.assign(s))
+                         else self.policy.assign(s, layer=self.path))
                 y = self._routed(q, k, v, r, modes)
             self._record(modes, s)
-        return self.spec.project(self.base, y.reshape(B, N, C))
+        return self.spec.project(self.routed_base, y.reshape(B, N, C))
+
+    @property
+    def routed_base(self) -> Any:
+        """What the routed path computes q, k, v and the output projection with: ``base``, or ``base`` with the
+        tuned projections in place of its own (`TunedProjections`); the exact path always runs ``base`` itself."""
+        return self.base if self.tuned is None else self.tuned.view(self.base)
 
     def _saliency(self, s: Tensor, tokens: int) -> Tensor:
         """Saliencies (B, H) in the units the thresholds use: the router's own, or times N (relative)."""
@@ -311,8 +323,9 @@ class PrimeAttention(PassThrough):
 
     def prime_parameters(self) -> dict[str, nn.Parameter]:
         """The parameters primeify adds and trains, by name relative to this module."""
-        return {f"{name}.{p}": getattr(getattr(self, name), p) for name in ("router", "surrogate")
-                for p in getattr(self, name).trainable_parameter_names}
+        modules = {"router": self.router, "surrogate": self.surrogate, "tuned": self.tuned}
+        return {f"{name}.{p}": module.get_parameter(p) for name, module in modules.items() if module is not None
+                for p in module.trainable_parameter_names}
 
     def extra_repr(self) -> str:
         return f"policy={self.policy!r}"
@@ -348,7 +361,7 @@ def every_pair(batch: int, heads: int) -> tuple[Tensor, Tensor]:
 def _accept_original_keys(module: PrimeAttention, state_dict: dict, prefix: str, *_: Any) -> None:
     """Let upstream checkpoints load into a wrapped model.
 
-    Keys under this layer without ``base.``/``router.``/``surrogate.`` are the original module's and
+    Keys under this layer without ``base.``/``router.``/``surrogate.``/``tuned.`` are the original module's and
     move under ``base.``. A checkpoint with no primeify keys for this layer (an upstream one) keeps
     the current router and surrogate weights, so ``load_state_dict(upstream, strict=True)`` works.
     """
@@ -357,6 +370,6 @@ def _accept_original_keys(module: PrimeAttention, state_dict: dict, prefix: str,
         rest = key[len(prefix):]
         if rest.split(".", 1)[0] not in _OWN_CHILDREN:
             state_dict[f"{prefix}base.{rest}"] = state_dict.pop(key)
-    if not any(key[len(prefix):].startswith(("router.", "surrogate.")) for key in own):
+    if not any(key[len(prefix):].startswith(("router.", "surrogate.", "tuned.")) for key in own):
         for name, param in module.prime_parameters().items():
             state_dict[prefix + name] = param.detach()

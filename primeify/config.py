@@ -14,7 +14,8 @@ __all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CHOICES", "BOUN
 SALIENCY_UNITS = ("absolute", "relative")
 # The allowed values of PrimeConfig's fields, in one place: the recipes' `surgery` section is derived from them.
 CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
-           "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear")}
+           "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear"),
+           "tuned_projections": (True, False)}
 BOUNDS = {"router_hidden": (1, None), "surrogate_hidden": (1, None), "dropout": (0.0, 0.99), "min_tokens": (0, None),
           "soft_temperature": (1e-6, None), "seed": (0, None)}  # (minimum, maximum), inclusive
 
@@ -59,6 +60,9 @@ class PrimeConfig:
         residual: the surrogate's gated per-token correction ``gamma * delta`` (False: ``C`` alone; ablation).
         surrogate: ``"mlp"`` (the method) or ``"linear"``: parameter-free linear attention with the
             head's own q and k, ``phi(q) (phi(k)^T V) / (phi(q) . sum phi(k))``, ``phi = elu + 1`` (ablation).
+        tuned_projections: give the routed path its own float32 copy of each layer's q/k/v and output
+            projections (`primeify.tuned.TunedProjections`), which distillation's stage 2 tunes
+            (``distill.stage2.train_exact_projections``); ``base`` and the exact policy keep the original ones.
         targets: module paths or ``re:`` patterns; required by the ``generic`` adapter and, for
             the other adapters, a replacement of the targets they find.
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
@@ -79,6 +83,7 @@ class PrimeConfig:
     context: str = "routed"
     residual: bool = True
     surrogate: str = "mlp"
+    tuned_projections: bool = False
     targets: list[str] | None = None
     check_finite: bool = True
     min_tokens: int = 0

@@ -1,10 +1,14 @@
 """Artifacts: the trained routers and surrogates of a wrapped model, and nothing else.
 
-A folder with ``primeify_config.json`` (format and primeify versions, backbone, target paths,
-hyperparameters, per-layer thresholds, a fingerprint of the base weights, a free-form summary)
-and ``primeify_model.safetensors`` (router and surrogate weights keyed ``<target>.<name>``, plus the
-projections of the base weights when distillation tuned them, ``<target>.base.qkv.weight`` ...).
-No pickles: JSON and safetensors only.
+A folder with ``primeify_config.json`` (format and primeify versions, backbone, target paths, the build
+config, each layer's runtime settings (thresholds, ``min_tokens``), the static plan if any, a fingerprint
+of the base weights, a free-form summary) and ``primeify_model.safetensors`` (the weights primeify trains,
+keyed ``<target>.<name>``: routers, surrogates and, when distillation tuned them, the routed path's own
+projections ``<target>.tuned.qkv.weight`` ...), in float32. The base model's weights are never written:
+an artifact loads onto the very checkpoint it was distilled from. No pickles: JSON and safetensors only.
+
+Format versions: 2 is written. 1 is read: its tuned base projections (``<target>.base.qkv.weight``) become
+the routed path's own (``<target>.tuned.qkv.weight``), and its layers take the build config's ``min_tokens``.
 """
 
 from __future__ import annotations
@@ -26,14 +30,16 @@ from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
 from .files import default_mode
-from .policy import RoutedPolicy, StaticPolicy
+from .policy import RoutedPolicy, StaticPolicy, make_policy
 
-__all__ = ["save", "load", "read_artifact", "set_thresholds", "set_static_plan", "Artifact", "CONFIG_NAME", "WEIGHTS_NAME",
-           "FORMAT_VERSION"]
+__all__ = ["save", "load", "read_artifact", "write_thresholds", "write_static_plan", "Artifact", "CONFIG_NAME",
+           "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
 
 CONFIG_NAME = "primeify_config.json"
 WEIGHTS_NAME = "primeify_model.safetensors"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+WEIGHTS_DTYPE = "float32"  # of every weight primeify trains and saves, whatever the base model's dtype
 
 
 def _fingerprint(layers: dict[str, PrimeAttention]) -> str:
@@ -48,12 +54,11 @@ def _fingerprint(layers: dict[str, PrimeAttention]) -> str:
     return digest.hexdigest()[:16]
 
 
-def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None = None,
-         tuned_base: dict[str, torch.Tensor] | None = None) -> Path:
+def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None = None) -> Path:
     """Write the artifact of a wrapped model to the folder ``path`` (created; files replaced atomically).
 
-    ``tuned_base`` adds base weights that distillation tuned (``<target>.base.qkv.weight``, ...), while the
-    model holds the original ones: the fingerprint is of the original weights, which the artifact loads onto.
+    It holds everything that decides how the model runs routed: the build config, each layer's thresholds and
+    ``min_tokens``, its static plan where every layer has one, and the weights primeify trains (float32).
     """
     from .surgery import WrapState, check_not_merged, prime_layers
 
@@ -62,13 +67,8 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     state = cast(WrapState, model.primeify_state)
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    tensors = {f"{p}.{name}": t.detach().to("cpu").contiguous()
+    tensors = {f"{p}.{name}": t.detach().to("cpu", torch.float32).contiguous()
                for p, layer in layers.items() for name, t in layer.prime_parameters().items()}
-    base = _base_parameters(layers)
-    for key, value in (tuned_base or {}).items():
-        if key not in base or base[key].shape != value.shape:
-            raise ArtifactError(f"tuned base weight {key!r} is not a base parameter of a wrapped layer of that shape")
-        tensors[key] = value.detach().to("cpu").contiguous()
     static = all(layer.static_plan is not None for layer in layers.values())
     thresholds = {}
     for p, layer in layers.items():
@@ -83,19 +83,20 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         "backbone": state.backbone,
         "targets": list(layers),
         "config": state.config.to_dict(),
+        "weights_dtype": WEIGHTS_DTYPE,
         "thresholds": thresholds,
+        "min_tokens": {p: layer.min_tokens for p, layer in layers.items()},
         "base_fingerprint": _fingerprint(layers),
-        "tuned_base": sorted(tuned_base or {}),
         "static_plan": {p: list(cast(StaticPolicy, layer.static_plan).modes) for p, layer in layers.items()} if static else None,
         "summary": summary or {},
     }
     _atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
-    _atomic_write(out / CONFIG_NAME, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
+    _write_json(out / CONFIG_NAME, meta)
     return out
 
 
-def _base_parameters(layers: dict[str, PrimeAttention]) -> dict[str, nn.Parameter]:
-    return {f"{p}.base.{name}": t for p, layer in layers.items() for name, t in layer.base.named_parameters()}
+def _write_json(target: Path, meta: dict[str, Any]) -> None:
+    _atomic_write(target, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
 
 
 def _atomic_write(target: Path, write: Any) -> None:
@@ -121,10 +122,10 @@ class Artifact:
     targets: list[str]
     config: PrimeConfig
     thresholds: dict[str, dict[str, float]]
+    min_tokens: dict[str, int]
     fingerprint: str
     tensors: dict[str, torch.Tensor]
     summary: dict[str, Any]
-    tuned_base: list[str]
     static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.static`)
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:
@@ -136,9 +137,13 @@ class Artifact:
             extra = sorted(set(layers) - set(self.targets))
             raise ArtifactError(f"{self.path} targets do not match the model: in the artifact only {missing[:5]}, "
                                 f"in the model only {extra[:5]}")
+        mine = _built(self.config)
+        other = next((_built(layer.config) for layer in layers.values() if _built(layer.config) != mine), None)
+        if other is not None:
+            changed = {k: (mine[k], other[k]) for k in mine if mine[k] != other[k]}
+            raise ArtifactError(f"{self.path} was made with other surgery settings than the model's layers were built with "
+                                f"(artifact, model): {changed}; unwrap the model and wrap it with the artifact instead")
         expected = {f"{p}.{n}": t.shape for p, layer in layers.items() for n, t in layer.prime_parameters().items()}
-        base = _base_parameters(layers)
-        expected.update({k: base[k].shape for k in self.tuned_base if k in base})
         missing = sorted(set(expected) - set(self.tensors))
         unexpected = sorted(set(self.tensors) - set(expected))
         wrong = [k for k in expected if k in self.tensors and self.tensors[k].shape != expected[k]]
@@ -159,20 +164,22 @@ class Artifact:
             )
 
     def load_into(self, layers: dict[str, PrimeAttention]) -> None:
-        base = _base_parameters(layers)
+        """Copy the weights and runtime settings into ``layers`` (checked by `check_against`) and give each the
+        artifact's own policy: its static plan where it has one, else routing by its thresholds and build config."""
         with torch.no_grad():
-            for key in self.tuned_base:  # projections that distillation tuned, onto the original weights
-                base[key].copy_(self.tensors[key])
             for p, layer in layers.items():
                 for name, param in layer.prime_parameters().items():
                     param.copy_(self.tensors[f"{p}.{name}"])
                 layer.set_thresholds(self.thresholds[p]["tau_low"], self.thresholds[p]["tau_high"])  # read_artifact checked them
+                layer.set_min_tokens(self.min_tokens[p])
                 layer.set_static_plan(None if self.static_plan is None else self.static_plan[p])  # check_against: fits
+                layer.policy = layer.static_plan or make_policy("routed", layer.config)  # binary routing stays binary
 
-    def set_default_policy(self, layers: dict[str, PrimeAttention]) -> None:
-        """The artifact's own policy: its static plan where it has one, else routing by its thresholds."""
-        for layer in layers.values():
-            layer.policy = layer.static_plan or RoutedPolicy()
+
+def _built(config: PrimeConfig) -> dict[str, Any]:
+    """What a layer's build config decides about the artifact's weights and routing: all of it but the seed of
+    the initialisation and the initial runtime settings, which loading replaces."""
+    return {k: v for k, v in config.to_dict().items() if k not in ("seed", "tau_low", "tau_high", "min_tokens")}
 
 
 def read_artifact(path: str | Path) -> Artifact:
@@ -186,31 +193,42 @@ def read_artifact(path: str | Path) -> Artifact:
     try:
         meta = json.loads(config_file.read_text())
         version = meta["format_version"]
-        if version != FORMAT_VERSION:
-            raise ArtifactError(f"{config_file} has format version {version}; this primeify reads version {FORMAT_VERSION}")
-        config = PrimeConfig.from_any({"saliency": "absolute", **meta["config"]})  # older artifacts: absolute
-        artifact = Artifact(folder, meta["backbone"], list(meta["targets"]), config, dict(meta["thresholds"]),
-                            meta["base_fingerprint"], {}, dict(meta.get("summary") or {}), list(meta.get("tuned_base", [])))
-        for target in artifact.targets:  # checked here: loading sets them on the layers after the weights
+        if version not in READABLE_VERSIONS:
+            raise ArtifactError(f"{config_file} has format version {version}; this primeify reads versions "
+                                f"{', '.join(map(str, READABLE_VERSIONS))} (upgrade primeify to read it)")
+        tuned_v1 = list(meta.get("tuned_base") or [])  # version 1 wrote tuned projections over base's names
+        config = PrimeConfig.from_any({"saliency": "absolute", **meta["config"],  # the oldest artifacts: absolute
+                                       **({"tuned_projections": True} if tuned_v1 else {})})
+        targets = list(meta["targets"])
+        min_tokens = meta.get("min_tokens") or dict.fromkeys(targets, config.min_tokens)  # version 1: the build value
+        artifact = Artifact(folder, meta["backbone"], targets, config, dict(meta["thresholds"]),
+                            {p: int(min_tokens[p]) for p in targets}, meta["base_fingerprint"], {},
+                            dict(meta.get("summary") or {}))
+        for target in targets:  # checked here: loading sets them on the layers after the weights
             check_thresholds(artifact.thresholds[target]["tau_low"], artifact.thresholds[target]["tau_high"], config.saliency)
+            if artifact.min_tokens[target] < 0:
+                raise ValueError(f"min_tokens of {target} is {artifact.min_tokens[target]}, must be >= 0")
         if meta.get("static_plan") is not None:
             plan = meta["static_plan"]
-            if sorted(plan) != sorted(artifact.targets):
+            if sorted(plan) != sorted(targets):
                 raise ArtifactError(f"{config_file}'s static plan does not name the artifact's targets")
-            artifact.static_plan = {p: StaticPolicy(tuple(plan[p])).modes for p in artifact.targets}  # values checked
+            artifact.static_plan = {p: StaticPolicy(tuple(plan[p])).modes for p in targets}  # values checked
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ArtifactError):
             raise
         raise ArtifactError(f"{config_file} is corrupt or incomplete ({type(exc).__name__}: {exc})") from exc
     try:
-        artifact.tensors = load_file(weights_file)
+        tensors = load_file(weights_file)
     except (SafetensorError, OSError) as exc:
         raise ArtifactError(f"{weights_file} is corrupt ({exc}); re-export the artifact") from exc
+    renamed = {key: key.replace(".base.", ".tuned.", 1) for key in tuned_v1}
+    artifact.tensors = {renamed.get(key, key): value for key, value in tensors.items()}
     return artifact
 
 
 def load(model: nn.Module, path: str | Path) -> nn.Module:
-    """Bring an artifact back: wraps a plain model, or loads into an already wrapped one."""
+    """Bring an artifact back: wraps a plain model, or loads into an already wrapped one (built with the same
+    config)."""
     from .surgery import WrapState, check_not_merged, prime_layers, wrap
 
     check_not_merged(model, "loaded into")
@@ -220,31 +238,33 @@ def load(model: nn.Module, path: str | Path) -> nn.Module:
     artifact = read_artifact(path)
     artifact.check_against(model, cast(WrapState, model.primeify_state).backbone, layers)
     artifact.load_into(layers)
-    artifact.set_default_policy(layers)
     return model
 
 
-def set_thresholds(path: str | Path, tau_low: float, tau_high: float, record: dict[str, Any]) -> None:
-    """Give every layer of the artifact at ``path`` the thresholds (``tau_low``, ``tau_high``) and keep
-    ``record`` (how they were chosen) in its summary under ``calibration``; the weights are not touched."""
+def write_thresholds(path: str | Path, tau_low: float, tau_high: float, record: dict[str, Any]) -> None:
+    """Write the thresholds (``tau_low``, ``tau_high``) for every layer into the artifact at ``path``, keeping
+    ``record`` (how they were chosen) in its summary under ``calibration``; the weights are not touched (a model
+    in memory: `primeify.apply_thresholds`)."""
     artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
-    config_file = artifact.path / CONFIG_NAME
-    meta = json.loads(config_file.read_text())
     check_thresholds(tau_low, tau_high, artifact.config.saliency)
-    meta["thresholds"] = {p: {"tau_low": tau_low, "tau_high": tau_high} for p in artifact.targets}
-    meta.setdefault("summary", {})["calibration"] = record
-    _atomic_write(config_file, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
+    _update_config(artifact, {"thresholds": {p: {"tau_low": tau_low, "tau_high": tau_high} for p in artifact.targets}},
+                   "calibration", record)
 
 
-def set_static_plan(path: str | Path, plan: dict[str, tuple[int, ...]] | None, record: dict[str, Any]) -> None:
+def write_static_plan(path: str | Path, plan: dict[str, tuple[int, ...]] | None, record: dict[str, Any]) -> None:
     """Write ``plan`` (`primeify.static.derive_plan`) into the artifact at ``path`` as its default policy, keeping
     ``record`` (how it was derived) in its summary under ``static``; None removes a plan. Weights are untouched."""
     artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
     if plan is not None and sorted(plan) != sorted(artifact.targets):
         raise ArtifactError(f"the plan names other layers than {artifact.path}'s targets")
+    modes = None if plan is None else {p: [int(m) for m in StaticPolicy(tuple(plan[p])).modes] for p in artifact.targets}
+    _update_config(artifact, {"static_plan": modes}, "static", record)
+
+
+def _update_config(artifact: Artifact, fields: dict[str, Any], record_name: str, record: dict[str, Any]) -> None:
+    """Replace ``fields`` of the artifact's config file and keep ``record`` in its summary under ``record_name``."""
     config_file = artifact.path / CONFIG_NAME
     meta = json.loads(config_file.read_text())
-    meta["static_plan"] = None if plan is None else {p: [int(m) for m in StaticPolicy(tuple(plan[p])).modes]
-                                                      for p in artifact.targets}
-    meta.setdefault("summary", {})["static"] = record
-    _atomic_write(config_file, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
+    meta.update(fields)
+    meta.setdefault("summary", {})[record_name] = record
+    _write_json(config_file, meta)

@@ -20,8 +20,11 @@ A `LayerPolicy` computes the layer itself from its q, k, v: distillation's stage
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
-from dataclasses import dataclass
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any, ClassVar, Union
 
@@ -29,6 +32,7 @@ import torch
 from torch import Tensor
 
 from .config import PrimeConfig, check_thresholds
+from .seeds import derive_seed
 
 __all__ = [
     "MEAN",
@@ -216,12 +220,19 @@ def split_counts(num_heads: int, fractions: tuple[float, float, float]) -> tuple
 @dataclass(frozen=True)
 class FixedPolicy:
     """Each sample's heads split in ``fractions``: the most salient exact, the next surrogate, the rest mean;
-    with ``order="random"`` by a random ranking instead (``seed``): the random-assignment baseline."""
+    with ``order="random"`` by a random ranking instead: the random-assignment baseline.
+
+    The random ranking is drawn afresh for every layer, every call and every sample of a batch, each from
+    ``derive_seed("random-heads", seed, layer, call, sample)``: reproducible for the same sequence of calls, and
+    never one pattern shared by all layers and samples. Each layer gets its own policy object (`make_policy`),
+    whose call counter starts at 0.
+    """
 
     fractions: tuple[float, float, float] = (0.5, 0.42, 0.08)
     order: str = "saliency"
     seed: int = 0
     name: ClassVar[str] = "fixed"
+    _calls: Iterator[int] = field(default_factory=itertools.count, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         fractions = tuple(float(f) for f in self.fractions)
@@ -232,13 +243,22 @@ class FixedPolicy:
         object.__setattr__(self, "fractions", fractions)
         if self.order not in ("saliency", "random"):
             raise ValueError(f"order must be 'saliency' or 'random', got {self.order!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
 
-    def assign(self, saliency: Tensor) -> Tensor:
-        """The most salient heads of each sample exact, the next surrogate, the rest mean."""
+    def assign(self, saliency: Tensor, layer: str = "") -> Tensor:
+        """Modes (B, H): the most salient heads of each sample exact, the next surrogate, the rest mean.
+
+        Args:
+            saliency: (B, H) saliencies (any units: only their order counts).
+            layer: the layer's path; a part of the random ranking's seed.
+        """
         _, n_surrogate, n_exact = split_counts(saliency.shape[-1], self.fractions)
         if self.order == "random":
-            g = torch.Generator().manual_seed(self.seed)
-            saliency = torch.rand(saliency.shape, generator=g).to(saliency.device)
+            call, where = next(self._calls), zlib.crc32(layer.encode())
+            draws = [torch.rand(saliency.shape[-1], generator=torch.Generator().manual_seed(
+                derive_seed("random-heads", seed=self.seed, layer=where, call=call, sample=b))) for b in range(len(saliency))]
+            saliency = torch.stack(draws).to(saliency.device)  # (B, H)
         rank = saliency.argsort(dim=-1, descending=True).argsort(dim=-1)  # (B, H): 0 = most salient
         modes = torch.full_like(rank, MEAN)
         modes[rank < n_exact + n_surrogate] = SURROGATE
@@ -304,7 +324,7 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
     if policy not in _POLICIES:
         raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
     cls = _POLICIES[policy]
-    allowed = [f.name for f in dataclasses.fields(cls)]
+    allowed = [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(kwargs) - set(allowed))
     if unknown:
         raise TypeError(f"policy {policy!r} takes {allowed}, got unknown {unknown}")

@@ -94,13 +94,13 @@ def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path
     import primeify
     from primeify.adapters import get_adapter
     from primeify.errors import ArtifactError
-    from primeify.export import CONFIG_NAME, set_static_plan
+    from primeify.export import CONFIG_NAME, write_static_plan
 
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")
     primeify.save(model, tmp_path / "a")
     plan = {p: (MEAN, SURROGATE, EXACT, EXACT) for p in primeify.prime_layers(model)}
-    set_static_plan(tmp_path / "a", plan, {"how": "test"})
+    write_static_plan(tmp_path / "a", plan, {"how": "test"})
     loaded = primeify.wrap(adapter.tiny_model(), "vggt", artifact=tmp_path / "a")
     policies = {p: layer.policy for p, layer in primeify.prime_layers(loaded).items()}
     assert policies == {p: StaticPolicy(m) for p, m in plan.items()}

@@ -4,7 +4,8 @@ Rows per view count, on the same samples:
 
 - ``teacher``: the wrapped model under the ``exact`` policy (the original function);
 - ``prime``: the ``routed`` policy with the artifact's thresholds;
-- ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``);
+- ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``), drawn
+  afresh for every layer and sample;
 - ``router+mean``: Prime's routers and thresholds, but every surrogate head mean-pooled instead
   (binary routing): the same exact heads, no surrogate;
 - ``static`` where every layer has a static plan (`primeify.static`): the plan instead of the router;
@@ -56,14 +57,15 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, merge: float | None,
-            merge_every: int) -> dict[str, Pass]:
-    """Every row's forward of one sample."""
+            merge_every: int, sample: int) -> dict[str, Pass]:
+    """Every row's forward of the ``sample``-th sample (the seed of its random heads: drawn afresh per sample)."""
     runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
             "prime": run_under(adapter.forward, model, images, "routed")}
     heads = heads_per_mode(runs["prime"].modes)
     total = sum(heads.values())
     fractions = tuple(heads[m] / total for m in MODE_NAMES)
-    runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random")
+    runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random",
+                                seed=sample)
     runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
     if static:
         runs["static"] = run_under(adapter.forward, model, images, "static")
@@ -93,10 +95,10 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
         rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
                                             for name in names}
         mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in names}
-        for sample in samples:
+        for index, sample in enumerate(samples):
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
-            runs = _passes(adapter, model, images, static, merge, merge_every)
+            runs = _passes(adapter, model, images, static, merge, merge_every, index)
             geometry = {name: _first(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)

@@ -14,9 +14,10 @@ def tokens_dataset(n=4):
 
 
 @pytest.mark.parametrize("train_projections", [False, True])
-def test_stage2_tunes_exact_projections_only_when_asked(tmp_path, train_projections):
+def test_stage2_tunes_the_routed_path_s_own_projections_only_when_asked(tmp_path, train_projections):
     torch.manual_seed(0)
-    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0})
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0,
+                                                                       "tuned_projections": train_projections})
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
     recipe = validate_recipe({"backbone": "generic", "distill": {
         "checkpoint_every": 100, "stage1": {"epochs": 0},
@@ -24,11 +25,19 @@ def test_stage2_tunes_exact_projections_only_when_asked(tmp_path, train_projecti
     summaries = Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], tmp_path, batch_size=2).fit()
     assert summaries[1].steps == 4 and set(summaries[1].losses) == {"outputs", "layers"}
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
-    projections = {n for n in before if ".base.qkv." in n or ".base.proj." in n}
+    tuned = {n for n in before if ".tuned." in n}
+    assert bool(tuned) == train_projections
     assert changed & {n for n in before if ".router." in n or ".surrogate." in n}
-    assert (changed & projections == projections) if train_projections else not (changed & projections)
-    assert not changed - projections - {n for n in before if ".router." in n or ".surrogate." in n}
+    assert changed & tuned == tuned  # every tuned projection moved
+    assert not changed - tuned - {n for n in before if ".router." in n or ".surrogate." in n}  # base never
     assert all(layer.policy.name == "exact" for layer in primeify.prime_layers(model).values())
+
+
+def test_projections_need_layers_built_with_their_own():
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS})
+    recipe = validate_recipe({"backbone": "generic", "distill": {"stage2": {"train_exact_projections": True}}})
+    with pytest.raises(ValueError, match="tuned_projections"):
+        Distiller(model, lambda m, x: {"out": m(x)}, tokens_dataset(), recipe["distill"], "unused", batch_size=2)
 
 
 def test_after_fit_the_new_modules_are_back_in_eval_mode_and_routing_is_deterministic(tmp_path):
@@ -59,7 +68,9 @@ def test_stage2_mixes_the_modes_the_recipe_names(tmp_path, mix, modes):
 
 def test_tuned_projections_never_move_the_teacher(tmp_path):
     torch.manual_seed(0)
-    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0})
+    original = TinyAlternating().eval()
+    reference = {k: v.clone() for k, v in original.state_dict().items()}
+    model = primeify.wrap(original, "generic", config={"targets": GLOBAL_TARGETS, "dropout": 0.0, "tuned_projections": True})
     sample = tokens_dataset(1)[0]
     teacher_outputs = []
 
@@ -76,8 +87,15 @@ def test_tuned_projections_never_move_the_teacher(tmp_path):
     assert len(teacher_outputs) == 3
     for out in teacher_outputs[1:]:
         assert torch.equal(out, teacher_outputs[0])  # the target stays the original model's
-    moved = [name for name, p in distiller.projections().items() if not torch.equal(p, distiller.original_projections[name])]
-    assert moved  # while the student's projections were tuned
+    layers = primeify.prime_layers(model)
+    moved = [p for p, layer in layers.items() if not torch.equal(layer.tuned.qkv.weight, layer.base.qkv.weight)]
+    assert moved == list(layers)  # the student's projections were tuned ...
+    unwrapped = primeify.unwrap(model)
+    for key, value in unwrapped.state_dict().items():  # ... and the original is what unwrap gives back, bit for bit
+        assert torch.equal(value, reference[key]), key
+    with torch.no_grad():
+        batch = torch.stack([sample["images"], sample["images"]])
+        torch.testing.assert_close(unwrapped(batch), teacher_outputs[0], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("train_routers", [False, True])
