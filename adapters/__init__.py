@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from torch import nn
 
-from primeify.errors import BackboneMismatchError
+from primeify.errors import BackboneMismatchError, InputError
 
 from .base import Adapter, SurgeryAdapter, no_builtin_model, resolve_targets
 from .da3 import DA3Adapter
@@ -14,7 +16,7 @@ from .vggt import VGGTAdapter
 from .vggt_omega import VGGTOmegaAdapter
 
 __all__ = ["Adapter", "SurgeryAdapter", "no_builtin_model", "resolve_targets", "get_adapter", "detect_adapter",
-           "list_backbones", "register_adapter"]
+           "find_targets", "list_backbones", "register_adapter"]
 
 # Detection tries them in this order; generic is never detected, only named.
 _ADAPTERS: dict[str, SurgeryAdapter] = {
@@ -59,7 +61,7 @@ def get_adapter(name: str, *, preset: str | None = None) -> SurgeryAdapter:
     if preset is None:
         return _ADAPTERS[name]
     if name != "da3":
-        raise ValueError(f"--preset names a Depth Anything 3 preset; --backbone {name} takes none")
+        raise InputError(f"--preset names a Depth Anything 3 preset; --backbone {name} takes none")
     return DA3Adapter(preset=preset)
 
 
@@ -73,3 +75,31 @@ def detect_adapter(model: nn.Module) -> SurgeryAdapter:
             "for another model use backbone='generic' with config={'targets': [...module paths or re: patterns...]}"
         )
     return found[0]
+
+
+def find_targets(model: nn.Module, backbone: str | SurgeryAdapter | None, targets: Sequence[str] | None = None, *,
+                 default: Sequence[str] = ()) -> tuple[SurgeryAdapter, list[str]]:
+    """The adapter of ``model`` and the module paths of the global attention that `primeify.wrap`,
+    `primeify.inspect` and `primeify.merge_tokens` act on; ``model`` is not changed.
+
+    Args:
+        model: the model.
+        backbone: an adapter, an adapter's name (`list_backbones`), or None to detect it from the module tree.
+        targets: exact module paths or ``re:`` patterns (`resolve_targets`); when empty or None, ``default``.
+        default: the paths to take when ``targets`` names none; when empty too, the adapter's own targets.
+
+    Raises:
+        BackboneMismatchError: an unknown name, or a model that is none of the known backbones or not of
+            ``backbone`` (`SurgeryAdapter.check_model`).
+        TargetNotFoundError: a path or pattern of ``targets`` matches no module.
+        ValueError: no target is found.
+    """
+    if isinstance(backbone, SurgeryAdapter):
+        adapter = backbone
+    else:
+        adapter = get_adapter(backbone) if backbone is not None else detect_adapter(model)
+    adapter.check_model(model)
+    paths = resolve_targets(model, targets) if targets else list(default) or adapter.targets(model)
+    if not paths:
+        raise ValueError(f"the {adapter.name} adapter found no target in {type(model).__name__}")
+    return adapter, paths

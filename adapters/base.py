@@ -19,7 +19,14 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from primeify.errors import BackboneMismatchError, TargetNotFoundError, WeightsError
+from primeify.errors import (
+    BackboneMismatchError,
+    InputError,
+    InputNotFoundError,
+    MissingPackageError,
+    TargetNotFoundError,
+    WeightsError,
+)
 from primeify.spec import AttentionSpec
 
 __all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream", "upstream_or_twin"]
@@ -136,13 +143,13 @@ class Adapter(SurgeryAdapter):
         and no checkpoint is needed. Built by the installed upstream package, else by primeify's twin.
 
         Raises:
-            ValueError: ``size`` is not one of `sizes` (the message lists them).
+            InputError (a ValueError): ``size`` is not one of `sizes` (the message lists them).
         """
         raise NotImplementedError(f"adapter {self.name!r} has no published sizes to build")
 
     def check_size(self, size: str) -> None:
         if size not in self.sizes:
-            raise ValueError(f"{self.name} has no size {size!r}; sizes: {', '.join(self.sizes) or 'none'}")
+            raise InputError(f"{self.name} has no size {size!r}; sizes: {', '.join(self.sizes) or 'none'}")
 
 
 def upstream_or_twin(module: str, cls: str, twin: Callable[[], nn.Module], what: str) -> tuple[nn.Module, str]:
@@ -155,11 +162,11 @@ def upstream_or_twin(module: str, cls: str, twin: Callable[[], nn.Module], what:
 
 
 def import_upstream(module: str, install: str, backbone: str) -> ModuleType:
-    """Import an upstream module, or say which command installs it."""
+    """Import an upstream module, or say which command installs it (`MissingPackageError`, an ImportError)."""
     try:
         return importlib.import_module(module)
     except ImportError as exc:
-        raise ImportError(
+        raise MissingPackageError(
             f"building {backbone} from a checkpoint needs its upstream package ({module!r} is not importable: {exc}); "
             f"install it with: {install}"
         ) from exc
@@ -174,10 +181,10 @@ def read_state_dict(path: str | Path, names: Sequence[str] = ("model.safetensors
     if path.is_dir():
         found = [path / n for n in names if (path / n).is_file()]
         if not found:
-            raise FileNotFoundError(f"{path} holds none of {', '.join(names)}")
+            raise InputNotFoundError(f"{path} holds none of {', '.join(names)}")
         path = found[0]
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise InputNotFoundError(f"checkpoint {path} does not exist")
     state = _read_safetensors(path) if path.suffix == ".safetensors" else _read_torch(path)
     if isinstance(state, dict) and isinstance(state.get("model"), dict):  # {"model": state_dict, ...}
         state = state["model"]

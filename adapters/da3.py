@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from primeify.data.preprocess import resize
-from primeify.errors import BackboneMismatchError, WeightsError
+from primeify.errors import BackboneMismatchError, InputError, MissingPackageError, WeightsError
 from primeify.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict
@@ -185,8 +185,8 @@ class DA3Adapter(Adapter):
             try:
                 model = self._network(preset).eval()
             except ModuleNotFoundError as exc:  # e.g. the giant presets' 3DGS head imports evo
-                raise ImportError(f"upstream builds {preset} with the package {exc.name!r}, which is not installed: "
-                                  f"pip install {exc.name}") from exc
+                raise MissingPackageError(f"upstream builds {preset} with the package {exc.name!r}, which is not "
+                                          f"installed: pip install {exc.name}") from exc
         return model, f"upstream depth_anything_3 preset {preset}, random weights"
 
     # Takes no other keyword arguments (the preset fixes the network): narrower than Adapter.build's **kwargs.
@@ -225,7 +225,7 @@ class DA3Adapter(Adapter):
             registry = import_upstream("depth_anything_3.registry", self.install, self.name).MODEL_REGISTRY
             _log_through_logging(import_upstream("depth_anything_3.utils.logger", self.install, self.name).logger)
             if preset not in registry:
-                raise ValueError(f"unknown Depth Anything 3 preset {preset!r}; known: {', '.join(registry)}")
+                raise InputError(f"unknown Depth Anything 3 preset {preset!r}; known: {', '.join(registry)}")
             return cfg.create_object(cfg.load_config(registry[preset]))
 
 
@@ -271,10 +271,10 @@ def _preset(path: Path, preset: str | None) -> str:
     config = path / "config.json" if path.is_dir() else None
     saved = _saved_preset(config) if config is not None and config.is_file() else None
     if preset is not None and saved is not None and preset != saved:
-        raise ValueError(f"preset {preset!r} was named, but {config} says {saved!r}; drop the preset (--preset) "
+        raise InputError(f"preset {preset!r} was named, but {config} says {saved!r}; drop the preset (--preset) "
                          "or fix the file")
     if preset is None and saved is None:
-        raise ValueError(f"{path} has no config.json naming its Depth Anything 3 preset: name it with --preset NAME "
+        raise InputError(f"{path} has no config.json naming its Depth Anything 3 preset: name it with --preset NAME "
                          f"on the command line or build(weights, preset='da3-small') in Python, or give a folder "
                          f'holding it as model.safetensors beside a config.json {{"model_name": NAME}}; presets with '
                          f"global attention: {', '.join(GLOBAL_PRESETS)}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from torch import nn
 
+from primeify.errors import InputError
 from primeify.spec import AttentionSpec
 
 from .base import SurgeryAdapter
@@ -24,7 +25,7 @@ class GenericAdapter(SurgeryAdapter):
     description = "any fused-qkv attention, targets given as paths or re: patterns"
 
     def targets(self, model: nn.Module) -> list[str]:
-        raise ValueError(
+        raise InputError(
             "the generic adapter needs its targets: wrap(model, 'generic', config={'targets': "
             "['blocks.1.attn', r're:blocks\\.\\d*[13579]\\.attn']})"
         )

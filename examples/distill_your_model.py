@@ -14,7 +14,7 @@ from torch import nn
 import primeify
 from primeify.calibrate import calibrate_thresholds
 from primeify.distill import Distiller
-from primeify.export import set_thresholds
+from primeify.export import write_thresholds
 from primeify.recipe import validate_recipe
 from primeify.reference import ReferenceAttention
 
@@ -67,7 +67,7 @@ with tempfile.TemporaryDirectory() as out:
     print({s.name: s.losses for s in stages})
     tau = calibrate_thresholds(model, forward, held_out, exact_fraction=0.25, mean_fraction=0.5)
     primeify.save(model, out + "/artifact")  # routers and surrogates only: safetensors + JSON
-    set_thresholds(out + "/artifact", *tau, record={"exact_fraction": 0.25, "mean_fraction": 0.5})
+    write_thresholds(out + "/artifact", *tau, record={"exact_fraction": 0.25, "mean_fraction": 0.5})
 
     torch.manual_seed(0)  # the same base weights, as when you load your checkpoint again
     fresh = TinyViT().eval()

@@ -9,15 +9,17 @@ as usual (e.g. ``VGGT.from_pretrained(...)``) and the rest is the same.
 import torch
 
 import primeify
-import primeify.teachers
 from primeify.adapters import get_adapter
 from primeify.data import SyntheticScenes
+from primeify.teachers import load_teacher, shipped_teacher_dir
 
 adapter = get_adapter("vggt")
-model = primeify.teachers.pretrained("vggt")  # or your own upstream VGGT / Pi3 / DA3 / VGGT-Omega
+model, card = load_teacher(shipped_teacher_dir("vggt"), "vggt")  # or your own upstream VGGT / Pi3 / DA3 / VGGT-Omega
 print(primeify.format_inspection(primeify.inspect(model)))
 
-images = SyntheticScenes(1, 8, 84, 112, seed=5)[0]["images"][None]  # (batch, views, 3, H, W) in [0, 1]
+# Scenes like the teacher's training ones, at the image size it was trained at (its card's): it saw no other.
+height, width = card["config"]["data"]["height"], card["config"]["data"]["width"]
+images = SyntheticScenes(1, 8, height, width, seed=5)[0]["images"][None]  # (batch, views, 3, H, W) in [0, 1]
 with torch.no_grad():
     before = adapter.forward(model, images)
 

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from .config import PrimeConfig, check_thresholds
 from .dropout import derive_seed
 from .errors import NonFiniteInputError
+from .gate import AUTO, LADDER, AutoGate
 from .passthrough import PassThrough
 from .policy import (
     EXACT,
@@ -88,6 +89,7 @@ class PrimeAttention(PassThrough):
         # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
         # function of the sample, not of the batch or the global RNG. None: ordinary dropout.
         self.dropout_seeds: list[int] | None = None
+        self.auto_gate: AutoGate | None = None  # measures min_tokens "auto"; shared by a model's layers (wrap)
         self.register_load_state_dict_pre_hook(_accept_original_keys)
         self.train(base.training)  # a wrapped eval-mode model stays in eval mode (no surrogate dropout)
 
@@ -112,8 +114,9 @@ class PrimeAttention(PassThrough):
         return self._tau_low, self._tau_high
 
     @property
-    def min_tokens(self) -> int:
-        """Below this many tokens the ``routed`` and ``fixed`` policies run the original attention."""
+    def min_tokens(self) -> int | str:
+        """Below this many tokens the ``routed``, ``fixed`` and ``static`` policies run the original attention;
+        ``"auto"``: the crossover measured on the device that runs the layer (`gate`)."""
         return self._min_tokens
 
     def set_thresholds(self, tau_low: float, tau_high: float) -> None:
@@ -129,18 +132,30 @@ class PrimeAttention(PassThrough):
         check_thresholds(tau_low, tau_high, self.config.saliency)
         self._tau_low, self._tau_high = tau_low, tau_high
 
-    def set_min_tokens(self, value: int) -> None:
+    def set_min_tokens(self, value: int | str) -> None:
         """Run the original attention below ``value`` tokens from the next forward on.
 
         Args:
-            value: the token count from which routing runs (0: always).
+            value: the token count from which routing runs (0: always), or ``"auto"`` (`primeify.gate`).
 
         Raises:
-            ValueError: ``value`` is negative; nothing has changed.
+            ValueError: ``value`` is negative or another word; nothing has changed.
         """
-        if value < 0:
-            raise ValueError(f"min_tokens must be >= 0, got {value}")
+        if value != AUTO and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+            raise ValueError(f"min_tokens must be a count >= 0 or 'auto', got {value!r}")
         self._min_tokens = value
+
+    def gate(self, x: Tensor) -> int:
+        """The ``min_tokens`` in force for the input ``x`` (B, N, C): the setting, or with ``"auto"`` the crossover
+        for x's device and dtype (autocast's where it is on), measured the first time it is needed."""
+        if self._min_tokens != AUTO:
+            return cast(int, self._min_tokens)
+        if x.shape[1] < LADDER[0]:
+            return LADDER[0]  # shorter than any length routing pays at: exact, without measuring
+        dtype = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else x.dtype
+        if self.auto_gate is None:
+            self.auto_gate = AutoGate()
+        return self.auto_gate.min_tokens(self, x.device, dtype)
 
     def set_static_plan(self, modes: tuple[int, ...] | None) -> None:
         """The plan ``set_policy(model, "static")`` runs: one mode per head (None: none).
@@ -157,7 +172,7 @@ class PrimeAttention(PassThrough):
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        short = N < self._min_tokens and isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy))
+        short = isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy)) and N < self.gate(x)
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
             if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from .compare import add_counts, heads_per_mode, run_under
+from .errors import InputError
 from .evaluate.metrics import depth_metrics, pose_metrics
 from .surgery import apply_thresholds, min_tokens_set_to, policy_set, prime_layers
 
@@ -38,21 +39,21 @@ CANDIDATES = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.20, 0.30, 0.50, 1.0)
 
 
 def parse_targets(items: Sequence[str]) -> dict[str, float]:
-    """``["exact=0.08", "auc_drop=0.01"]`` -> ``{"exact": 0.08, "auc_drop": 0.01}``, or ValueError saying why."""
+    """``["exact=0.08", "auc_drop=0.01"]`` -> ``{"exact": 0.08, "auc_drop": 0.01}``, or InputError (a ValueError) saying why."""
     out: dict[str, float] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in TARGETS:
-            raise ValueError(f"target {item!r}: expected KEY=VALUE with KEY one of {', '.join(TARGETS)} "
+            raise InputError(f"target {item!r}: expected KEY=VALUE with KEY one of {', '.join(TARGETS)} "
                              "(e.g. exact=0.08, auc_drop=0.01, abs_rel=0.02)")
         try:
             out[key] = float(value)
         except ValueError:
-            raise ValueError(f"target {item!r}: {value!r} is not a number") from None
+            raise InputError(f"target {item!r}: {value!r} is not a number") from None
         if not 0 <= out[key] <= 1:
-            raise ValueError(f"target {item!r}: the value must lie in [0, 1]")
+            raise InputError(f"target {item!r}: the value must lie in [0, 1]")
     if not out:
-        raise ValueError(f"give at least one target: {', '.join(t + '=...' for t in TARGETS)}")
+        raise InputError(f"give at least one target: {', '.join(t + '=...' for t in TARGETS)}")
     return out
 
 

@@ -67,7 +67,8 @@ class PrimeConfig:
             the other adapters, a replacement of the targets they find.
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
         min_tokens: below this many tokens a routed layer runs exact attention, which is cheaper
-            there than the router's overhead (``primeify bench layer`` measures the crossover).
+            there than the router's overhead; ``"auto"``: the crossover measured on the device and dtype the
+            model runs on, once, and kept beside the artifact (`primeify.gate`).
         seed: seed of the router and surrogate initialisation (paper: 67).
     """
 
@@ -86,7 +87,7 @@ class PrimeConfig:
     tuned_projections: bool = False
     targets: list[str] | None = None
     check_finite: bool = True
-    min_tokens: int = 0
+    min_tokens: int | str = 0
     seed: int = 67
 
     def __post_init__(self) -> None:
@@ -94,8 +95,12 @@ class PrimeConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}")
         check_thresholds(self.tau_low, self.tau_high, self.saliency)
+        if isinstance(self.min_tokens, str) and self.min_tokens != "auto":
+            raise ValueError(f"min_tokens must be a count >= 0 or 'auto', got {self.min_tokens!r}")
         for name, (low, high) in BOUNDS.items():
             value = getattr(self, name)
+            if name == "min_tokens" and value == "auto":
+                continue
             if value < low or (high is not None and value > high):
                 raise ValueError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
         if isinstance(self.targets, str):

@@ -8,6 +8,7 @@ random-weight configuration) on synthetic scenes at the teacher's resolution.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -19,12 +20,15 @@ from accelerate import PartialState
 from torch import Tensor, nn
 from torch.utils.data import Subset
 
-from . import export
+from . import export, gate
 from .calibrate import calibrate_thresholds, choose, explore
 from .compare import add_counts, heads_per_mode, output_errors, run_under
+from .errors import InputError, InputNotFoundError
+from .gate import AutoGate
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
 from .runs import RUN_RECORD, RunFolder, refuse_changes
-from .surgery import apply_thresholds, prime_layers, set_policy, wrap
+from .seeds import derive_seed
+from .surgery import apply_thresholds, prime_layers, set_policy, share_gate, wrap
 from .teachers.source import resolve_teacher
 
 if TYPE_CHECKING:
@@ -33,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["convert", "format_summary", "build_datasets", "size_problem", "held_out_split", "held_out_report"]
 
-RUN_FILES = ("recipe.yaml", RUN_RECORD, "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, "train")
+RUN_FILES = ("recipe.yaml", RUN_RECORD, "summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME, gate.CACHE_NAME, "train")
 RESULTS = ("summary.json", export.CONFIG_NAME, export.WEIGHTS_NAME)  # only a completed run has them
 
 
@@ -46,12 +50,13 @@ def build_datasets(adapter: Adapter, data: dict[str, Any], seed: int,
         p = adapter.patch_size  # render straight at a size the backbone takes: multiples of its patch
         height, width = max(p, round(data["height"] / p) * p), max(p, round(data["width"] / p) * p)
         train = SyntheticScenes(data["num_scenes"], data["views"], height, width, seed=seed)
-        val = SyntheticScenes(data["val_samples"], data["views"], height, width, seed=seed + 1) if data["val_samples"] else None
+        held = derive_seed("held-out-scenes", seed=seed)  # never another run's training seed, as seed + 1 would be
+        val = SyntheticScenes(data["val_samples"], data["views"], height, width, seed=held) if data["val_samples"] else None
         return train, val, []
     from .data.folders import ImageSequences
 
     full = ImageSequences(data["path"], data["views"], sampling=data["sampling"], stride=data["stride"], seed=seed,
-                          preprocess=adapter.preprocess, check_size=lambda h, w: size_problem(adapter, h, w))
+                          preprocess=adapter.preprocess, check_size=functools.partial(size_problem, adapter))
     train_idx, val_idx = held_out_split(full.samples, data["val_samples"], log)
     return Subset(full, train_idx), Subset(full, val_idx) if val_idx else None, [str(p) for p in full.skipped]
 
@@ -178,7 +183,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     record = folder.read_record() if mode == "resume" else {}  # what a resumed run was started from
     demo = record.get("demo", False) if mode == "resume" else weights is None and data is None
     if data is not None and not Path(data).is_dir():
-        raise FileNotFoundError(f"--data {data}: no such folder (expected images, or folders of images per scene)")
+        raise InputNotFoundError(f"--data {data}: no such folder (expected images, or folders of images per scene)")
     extra = list(overrides) + (["data.source=folder", f"data.path={data}"] if data is not None else [])
     if demo and mode != "resume":
         extra = [*_teacher_size(backbone), *extra]  # the command line's own sizes still win
@@ -194,7 +199,7 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
     export_cfg = cfg["export"]
     if val is None and (export_cfg["thresholds"] == "calibrate" or export_cfg["max_auc_drop"] is not None
                         or export_cfg["max_abs_rel"] is not None):
-        raise ValueError("export.thresholds=calibrate (and any export.max_* floor) needs held-out samples: set "
+        raise InputError("export.thresholds=calibrate (and any export.max_* floor) needs held-out samples: set "
                          "data.val_samples > 0, or export.thresholds=fixed")
     processes = PartialState(cpu=not torch.cuda.is_available())  # cpu=True: torchrun on CPUs means gloo
     if processes.is_main_process:  # only after every input has been checked
@@ -224,8 +229,13 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
     """Wrap, train both stages, then (on the main process) choose the thresholds and export; results go into
     ``summary``, which the artifact embeds."""
     seed, export_cfg = cfg["distill"]["seed"], cfg["export"]
-    wrap(model, cfg["backbone"], config={**cfg["surgery"], "seed": seed,
-                                         "tau_low": export_cfg["tau_low"], "tau_high": export_cfg["tau_high"]})
+    wrap(model, cfg["backbone"], config={**cfg["surgery"], "seed": seed, "tau_low": export_cfg["tau_low"],
+                                         "tau_high": export_cfg["tau_high"],
+                                         "tuned_projections": cfg["distill"]["stage2"]["train_exact_projections"]})
+    # min_tokens "auto", measured where the conversion runs (at the mix the thresholds aim for), kept in the artifact
+    mix = (export_cfg["mean_fraction"], 1.0 - export_cfg["mean_fraction"] - export_cfg["exact_fraction"],
+           export_cfg["exact_fraction"])
+    share_gate(model, AutoGate(folder.out / gate.CACHE_NAME, mix, log=log))
 
     from .distill.trainer import Distiller
 
@@ -237,7 +247,7 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
             apply_thresholds(model, *tau)
 
     distiller = Distiller(model, adapter.forward, train, cfg["distill"], folder.out / "train",
-                          batch_size=cfg["data"]["batch_size"])
+                          batch_size=cfg["data"]["batch_size"], workers=cfg["data"]["workers"])
     # A resumed run that never reached a checkpoint starts from step 0, with its saved recipe.
     stages = distiller.fit(resume="latest" if resume and folder.checkpoint() else None, before_stage=before_stage)
     summary["stages"] = [vars(s) for s in stages]
@@ -259,9 +269,7 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])
     summary["seconds"] = time.perf_counter() - began
     set_policy(model, "routed")
-    tuned = {k: v.detach().clone() for k, v in distiller.projections().items()}
-    with distiller.originals():  # fingerprinted on the original weights; the tuned projections ride along
-        export.save(model, folder.out, summary=summary, tuned_base=tuned)
+    export.save(model, folder.out, summary=summary)
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -1,9 +1,20 @@
-"""Named errors. Each message says what was wrong, what was found instead, and what to do."""
+"""Named errors. Each message says what was wrong, what was found instead, and what to do.
+
+The command line reports a named error in one line (exit 2 where it derives from ValueError, TypeError,
+FileNotFoundError or FileExistsError: bad input; else exit 1: a runtime failure) and shows the traceback of
+anything else, a bug. A named error also derives from the builtin a caller of the Python API would expect.
+"""
 
 from __future__ import annotations
 
 __all__ = [
     "PrimeifyError",
+    "InputError",
+    "InputNotFoundError",
+    "RunExistsError",
+    "MissingPackageError",
+    "DeviceError",
+    "DataReadError",
     "AlreadyWrappedError",
     "NotWrappedError",
     "TargetNotFoundError",
@@ -22,6 +33,30 @@ __all__ = [
 
 class PrimeifyError(Exception):
     """Base class of every error primeify raises on purpose."""
+
+
+class InputError(PrimeifyError, ValueError):
+    """Bad input from the caller: an argument, a setting or data that cannot work as given."""
+
+
+class InputNotFoundError(PrimeifyError, FileNotFoundError):
+    """A path the caller named does not exist, or does not hold what it must (a run to resume, a teacher)."""
+
+
+class RunExistsError(PrimeifyError, FileExistsError):
+    """An output folder already holds a run, and neither resuming nor replacing it was asked for."""
+
+
+class MissingPackageError(PrimeifyError, ImportError):
+    """A package that the asked-for feature needs is not installed."""
+
+
+class DeviceError(PrimeifyError, RuntimeError):
+    """The device asked for is not available on this machine."""
+
+
+class DataReadError(PrimeifyError, RuntimeError):
+    """Data files that passed the checks fail to decode when read (damaged after the check, or only partly readable)."""
 
 
 class AlreadyWrappedError(PrimeifyError):

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -29,8 +27,8 @@ from torch import nn
 from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
-from .files import default_mode
-from .policy import RoutedPolicy, StaticPolicy, make_policy
+from .files import atomic_write, write_json
+from .policy import MODE_NAMES, RoutedPolicy, StaticPolicy, make_policy
 
 __all__ = ["save", "load", "read_artifact", "write_thresholds", "write_static_plan", "Artifact", "CONFIG_NAME",
            "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
@@ -90,27 +88,9 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         "static_plan": {p: list(cast(StaticPolicy, layer.static_plan).modes) for p, layer in layers.items()} if static else None,
         "summary": summary or {},
     }
-    _atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
-    _write_json(out / CONFIG_NAME, meta)
+    atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
+    write_json(out / CONFIG_NAME, meta)
     return out
-
-
-def _write_json(target: Path, meta: dict[str, Any]) -> None:
-    _atomic_write(target, lambda f: Path(f).write_text(json.dumps(meta, indent=2) + "\n"))
-
-
-def _atomic_write(target: Path, write: Any) -> None:
-    for stale in target.parent.glob(f".{target.name}.*"):  # left behind by a write that was killed
-        stale.unlink(missing_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, default_mode())  # not mkstemp's (nor safetensors') 0o600: as readable as the rest of the folder
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 @dataclass
@@ -122,11 +102,21 @@ class Artifact:
     targets: list[str]
     config: PrimeConfig
     thresholds: dict[str, dict[str, float]]
-    min_tokens: dict[str, int]
+    min_tokens: dict[str, int | str]
     fingerprint: str
     tensors: dict[str, torch.Tensor]
     summary: dict[str, Any]
     static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.static`)
+
+    @property
+    def mix(self) -> tuple[float, float, float]:
+        """The shares of heads (mean, surrogate, exact) it routed its held-out samples to (the paper's mix if
+        not recorded): what ``min_tokens: auto`` times the layer at."""
+        shares = self.summary.get("held_out", {}).get("mix")
+        if not shares:
+            return 0.5, 0.42, 0.08
+        mean, surrogate, exact = (float(shares[m]) for m in MODE_NAMES)
+        return mean, surrogate, exact
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:
         """Raise `ArtifactError` unless the artifact fits these (not yet inserted) layers."""
@@ -202,12 +192,10 @@ def read_artifact(path: str | Path) -> Artifact:
         targets = list(meta["targets"])
         min_tokens = meta.get("min_tokens") or dict.fromkeys(targets, config.min_tokens)  # version 1: the build value
         artifact = Artifact(folder, meta["backbone"], targets, config, dict(meta["thresholds"]),
-                            {p: int(min_tokens[p]) for p in targets}, meta["base_fingerprint"], {},
-                            dict(meta.get("summary") or {}))
+                            {p: min_tokens[p] for p in targets}, meta["base_fingerprint"], {}, dict(meta.get("summary") or {}))
         for target in targets:  # checked here: loading sets them on the layers after the weights
             check_thresholds(artifact.thresholds[target]["tau_low"], artifact.thresholds[target]["tau_high"], config.saliency)
-            if artifact.min_tokens[target] < 0:
-                raise ValueError(f"min_tokens of {target} is {artifact.min_tokens[target]}, must be >= 0")
+            PrimeConfig(min_tokens=artifact.min_tokens[target])  # a count >= 0 or "auto", else ValueError
         if meta.get("static_plan") is not None:
             plan = meta["static_plan"]
             if sorted(plan) != sorted(targets):
@@ -267,4 +255,4 @@ def _update_config(artifact: Artifact, fields: dict[str, Any], record_name: str,
     meta = json.loads(config_file.read_text())
     meta.update(fields)
     meta.setdefault("summary", {})[record_name] = record
-    _write_json(config_file, meta)
+    write_json(config_file, meta)

@@ -1,4 +1,4 @@
-"""The mode a new file gets: 0o666 less the umask, as for every other file of a folder.
+"""Writing files: atomically (a killed write never leaves half a file), with the mode of the folder's other files.
 
 `tempfile.mkstemp` and safetensors' writer (0.8) both create files 0o600, readable by their owner only,
 which made artifacts and checkpoints private in folders whose other files everyone can read.
@@ -6,9 +6,14 @@ which made artifacts and checkpoints private in folders whose other files everyo
 
 from __future__ import annotations
 
+import json
 import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
-__all__ = ["default_mode"]
+__all__ = ["default_mode", "atomic_write", "write_json"]
 
 
 def default_mode() -> int:
@@ -17,3 +22,24 @@ def default_mode() -> int:
     mask = os.umask(0o077)
     os.umask(mask)
     return 0o666 & ~mask
+
+
+def atomic_write(target: Path, write: Callable[[str], Any]) -> None:
+    """``write(tmp)`` a temporary file beside ``target``, then rename it over ``target``: readers see the old
+    file or the new one, never a part. Temporary files a killed write left behind are removed first."""
+    for stale in target.parent.glob(f".{target.name}.*"):
+        stale.unlink(missing_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, default_mode())  # not mkstemp's (nor safetensors') 0o600: as readable as the rest of the folder
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_json(target: Path, data: dict[str, Any]) -> None:
+    """``data`` as indented JSON at ``target``, atomically."""
+    atomic_write(target, lambda f: Path(f).write_text(json.dumps(data, indent=2) + "\n"))

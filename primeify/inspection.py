@@ -24,13 +24,15 @@ def _added_parameters(num_heads: int, head_dim: int, config: PrimeConfig) -> int
 def inspect(model: nn.Module, backbone: str | None = None, *,
             config: PrimeConfig | Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The targets a wrap would replace, their heads and head size, tokens per frame at the
-    backbone's default resolution, and the parameters a wrap would add. ``model`` is not changed."""
-    from primeify.adapters import Adapter, detect_adapter, get_adapter, resolve_targets
+    backbone's default resolution, and the parameters a wrap would add. ``model`` is not changed.
+
+    Raises:
+        BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError, ValueError: as `primeify.wrap` would.
+    """
+    from primeify.adapters import Adapter, find_targets
 
     config = PrimeConfig.from_any(config)
-    adapter = get_adapter(backbone) if backbone is not None else detect_adapter(model)
-    adapter.check_model(model)
-    paths = resolve_targets(model, config.targets) if config.targets else adapter.targets(model)
+    adapter, paths = find_targets(model, backbone, config.targets)
     layers: list[dict[str, Any]] = []
     for path in paths:
         module = model.get_submodule(path)

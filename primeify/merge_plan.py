@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .errors import MergingError
+
 __all__ = ["MergePlan", "MergeStats", "SharedPlans", "shared_plans", "DST_STRIDE", "check_ratio", "partition", "bipartite_match",
            "plan_merge", "merge", "unmerge", "merge_positions"]
 
@@ -29,10 +31,10 @@ def check_ratio(ratio: float) -> float:
         ratio: share of the eligible tokens merged away.
 
     Raises:
-        ValueError: ``ratio`` is not a number in [0, 1) (a bool, a string, NaN, 1 or more, negative).
+        MergingError (a ValueError): ``ratio`` is not a number in [0, 1) (a bool, a string, NaN, 1 or more, negative).
     """
     if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0.0 <= ratio < 1.0:
-        raise ValueError(f"the merge ratio is the share of eligible tokens merged away, a number in [0, 1); got {ratio!r}")
+        raise MergingError(f"the merge ratio is the share of eligible tokens merged away, a number in [0, 1); got {ratio!r}")
     return float(ratio)
 
 
@@ -88,7 +90,7 @@ class SharedPlans:
 
     def __init__(self, every: int) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"layers per shared merge plan must be an int >= 1; got {every!r}")
+            raise MergingError(f"layers per shared merge plan must be an int >= 1; got {every!r}")
         self.every = every
         self._generation = 0
         self._plans: dict[int, tuple[int, tuple[object, ...], MergePlan, MergeStats]] = {}  # by leader, with its generation
@@ -117,7 +119,7 @@ def shared_plans(every: int) -> SharedPlans | None:
     """`SharedPlans` for groups of ``every`` layers, or None for 1 (every layer matches for itself).
 
     Raises:
-        ValueError: ``every`` is not an int >= 1.
+        MergingError (a ValueError): ``every`` is not an int >= 1.
     """
     plans = SharedPlans(every)
     return plans if plans.every > 1 else None

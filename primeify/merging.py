@@ -96,7 +96,7 @@ class MergedAttention(PassThrough):
                  seed: int = 0, path: str = "", shared: SharedPlans | None = None, index: int = 0) -> None:
         super().__init__()
         if match not in MATCH_METRICS:
-            raise ValueError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")
+            raise MergingError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")
         if match == "keys":
             spec.check(_original(base), path)
         self.base = base
@@ -291,17 +291,17 @@ def merge_tokens(
         plan_every: consecutive layers that share one merge plan (`SharedPlans`); 1: every layer matches.
 
     Raises:
-        ValueError: a ratio outside [0, 1), an unknown ``match``, no target, no known special tokens or tokens per frame,
-            ``plan_every`` below 1.
-        MergingError: the model is merged already.
+        MergingError (a ValueError): a ratio outside [0, 1), an unknown ``match``, no known special tokens or tokens
+            per frame, ``plan_every`` below 1, a model that is merged already.
+        ValueError: no target.
         BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError: as `primeify.wrap`.
         All before anything in ``model`` has changed.
     """
-    from primeify.adapters import Adapter, detect_adapter, get_adapter, resolve_targets
+    from primeify.adapters import Adapter, detect_adapter, find_targets, get_adapter
 
     ratio = check_ratio(ratio)
     if match not in MATCH_METRICS:
-        raise ValueError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")
+        raise MergingError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")
     if merged_layers(model) or hasattr(model, _STATE):
         raise MergingError(f"{type(model).__name__} is token-merged already; call primeify.unmerge_tokens(model) first")
     state: WrapState | None = getattr(model, "primeify_state", None)
@@ -311,19 +311,15 @@ def merge_tokens(
     if state is not None and adapter.name != state.backbone:
         raise BackboneMismatchError(f"{type(model).__name__} is wrapped as a {state.backbone} model; merge_tokens was "
                                     f"given backbone {adapter.name!r}")
-    adapter.check_model(model)
-    primes = prime_layers(model)
-    paths = resolve_targets(model, targets) if targets else list(primes) or adapter.targets(model)
-    if not paths:
-        raise ValueError(f"the {adapter.name} adapter found no target in {type(model).__name__}")
+    adapter, paths = find_targets(model, adapter, targets, default=list(prime_layers(model)))
     special = _special_tokens(adapter, special)
     images_adapter = adapter if tokens_per_frame is None and isinstance(adapter, Adapter) else None
     if tokens_per_frame is None and images_adapter is None:
-        raise ValueError(f"the {adapter.name} adapter cannot tell the tokens per frame from the images: pass "
-                         "tokens_per_frame= (special tokens included)")
+        raise MergingError(f"the {adapter.name} adapter cannot tell the tokens per frame from the images: pass "
+                           "tokens_per_frame= (special tokens included)")
     if tokens_per_frame is not None and (isinstance(tokens_per_frame, bool) or not isinstance(tokens_per_frame, int)
                                          or tokens_per_frame <= special):
-        raise ValueError(f"tokens_per_frame must be an int above the {special} special tokens; got {tokens_per_frame!r}")
+        raise MergingError(f"tokens_per_frame must be an int above the {special} special tokens; got {tokens_per_frame!r}")
     shared = shared_plans(plan_every)  # checks plan_every
     layers = {path: MergedAttention(module, _spec(adapter, model, path, module), ratio, special,
                                     tokens_per_frame=tokens_per_frame, match=match,
@@ -363,9 +359,9 @@ def _spec(adapter: SurgeryAdapter, model: nn.Module, path: str, module: nn.Modul
 def _special_tokens(adapter: SurgeryAdapter, special: int | None) -> int:
     count = special if special is not None else getattr(adapter, "special_tokens", None)
     if count is None:
-        raise ValueError(f"the {adapter.name} adapter does not know the special tokens per frame: pass special=")
+        raise MergingError(f"the {adapter.name} adapter does not know the special tokens per frame: pass special=")
     if isinstance(count, bool) or not isinstance(count, int) or count < 0:
-        raise ValueError(f"special must be an int >= 0 (special tokens per frame); got {count!r}")
+        raise MergingError(f"special must be an int >= 0 (special tokens per frame); got {count!r}")
     return count
 
 

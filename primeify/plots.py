@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from .errors import MissingPackageError
+
 __all__ = ["pyplot", "plot_routing", "plot_latency", "plot_layer_scaling"]
 
 
 def pyplot() -> Any:
-    """``matplotlib.pyplot`` on the file-only Agg backend; an ImportError naming the install command without it.
+    """``matplotlib.pyplot`` on the file-only Agg backend; a `MissingPackageError` naming the install command without it.
 
     The CLI calls this before any work, so that ``--plot`` without matplotlib fails at once, not after the run.
     """
@@ -18,8 +20,8 @@ def pyplot() -> Any:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:
-        raise ImportError(f"--plot needs matplotlib, which cannot be imported ({exc}); install it with "
-                          "pip install 'primeify[plots]' (or pip install matplotlib), or drop --plot") from exc
+        raise MissingPackageError(f"--plot needs matplotlib, which cannot be imported ({exc}); install it with "
+                                  "pip install 'primeify[plots]' (or pip install matplotlib), or drop --plot") from exc
     return plt
 
 

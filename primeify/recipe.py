@@ -60,9 +60,10 @@ def _stage(epochs: int, lr: float) -> dict[str, Field]:
 
 
 # The recipe's own defaults where they differ from PrimeConfig's (which `wrap` uses as they are): a recipe
-# converts a real model, where exact attention is cheaper than routing below about 1024 tokens (`primeify bench
-# layer` measures it), and relative thresholds hold across sequence lengths (README, "Routing across lengths").
-RECIPE_SURGERY_DEFAULTS = {"min_tokens": 1024, "saliency": "relative"}
+# converts a real model, where exact attention is cheaper than routing below a length that depends on the
+# device (`primeify.gate` measures it where the artifact runs), and relative thresholds hold across sequence
+# lengths (README, "Routing across lengths").
+RECIPE_SURGERY_DEFAULTS = {"min_tokens": "auto", "saliency": "relative"}
 _SURGERY_KEYS = ("router_hidden", "surrogate_hidden", "dropout", "targets", "min_tokens", "saliency", "routing", "query",
                  "context", "residual", "surrogate")
 
@@ -75,6 +76,8 @@ def surgery_schema() -> dict[str, Field]:
         default = RECIPE_SURGERY_DEFAULTS.get(name, getattr(base, name))
         if name == "targets":
             out[name] = Field(list, None, nullable=True)
+        elif name == "min_tokens":  # a count, or "auto": measured on the device that runs the artifact
+            out[name] = Field((int, str), default, choices=("auto",), minimum=BOUNDS[name][0])
         elif isinstance(default, bool):
             out[name] = Field(bool, default)
         else:
@@ -99,9 +102,12 @@ SCHEMA: dict[str, Any] = {
         "width": Field(int, 56, minimum=1),
         "val_samples": Field(int, 4, minimum=0),
         "batch_size": Field(int, 1, minimum=1),
+        # loader processes per training process, reading samples ahead of the step (0: the step's own thread);
+        # "auto": none on a CPU, up to 4 on an accelerator. Any value trains the same weights.
+        "workers": Field((int, str), "auto", choices=("auto",), minimum=0, maximum=64),
     },
     "distill": {
-        "seed": Field(int, PrimeConfig.seed),  # of the routers' initialisation and of the training
+        "seed": Field(int, PrimeConfig.seed, minimum=0),  # of the routers' initialisation and of the training
         # fp16 would need a loss scaler stepping the optimizer; bf16 needs none (and is what GPUs train in)
         "mixed_precision": Field(str, "auto", choices=("auto", "no", "bf16")),
         "checkpoint_every": Field(int, 50, minimum=1),
@@ -152,11 +158,15 @@ def _coerce(value: Any, f: Field, path: str, errors: list[str]) -> Any:
     if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
         errors.append(f"{path}: expected {' or '.join(k.__name__ for k in kinds)}, got {type(value).__name__} {value!r}")
         return value
-    if f.choices is not None and value not in f.choices:
-        errors.append(f"{path}: {value!r} is not allowed; allowed: {', '.join(map(repr, f.choices))}")
-    if f.minimum is not None and value < f.minimum:
+    # A field of words or numbers (data.workers: "auto" or a count): the choices are its words, the bounds its numbers'.
+    either = str in kinds and (int in kinds or float in kinds)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if f.choices is not None and value not in f.choices and not (either and number):
+        errors.append(f"{path}: {value!r} is not allowed; allowed: {', '.join(map(repr, f.choices))}"
+                      + (" or a number" if either else ""))
+    if number and f.minimum is not None and value < f.minimum:
         errors.append(f"{path}: {value!r} is below the minimum {f.minimum}")
-    if f.maximum is not None and value > f.maximum:
+    if number and f.maximum is not None and value > f.maximum:
         errors.append(f"{path}: {value!r} is above the maximum {f.maximum}")
     return value
 

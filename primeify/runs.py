@@ -21,14 +21,16 @@ from pathlib import Path
 from typing import Any
 
 from .distill.checkpoint import latest_checkpoint
+from .errors import InputError, InputNotFoundError, RunExistsError
 from .recipe import RecipeError
 
 __all__ = ["RunFolder", "flatten", "changed_keys", "refuse_changes", "MAY_CHANGE_ON_RESUME", "REPLACED", "RUN_RECORD"]
 
 REPLACED = ".replaced"
 RUN_RECORD = "run.json"
-# Keys that only say how often to log, checkpoint and score: a resumed run trains the same with any value.
-MAY_CHANGE_ON_RESUME = ("distill.log_every", "distill.checkpoint_every", "distill.keep_checkpoints",
+# Keys that only say how often to log, checkpoint and score, or how many processes read the data: a resumed run
+# trains the same with any value.
+MAY_CHANGE_ON_RESUME = ("data.workers", "distill.log_every", "distill.checkpoint_every", "distill.keep_checkpoints",
                         "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
                         "train.eval_every", "train.eval_views", "train.eval_scenes")
 
@@ -90,12 +92,12 @@ class RunFolder:
         Reads only; raises with the way forward when the folder holds a run the flags do not cover.
         """
         if resume and overwrite:
-            raise ValueError("--resume continues the run in --out and --overwrite replaces it: pass one of them")
+            raise InputError("--resume continues the run in --out and --overwrite replaces it: pass one of them")
         existing, hint = self.existing(), f"`{self.command} --out {self.out}"
         if resume:
             if not self.config_path.is_file():
-                raise FileNotFoundError(f"--resume: {self.out} holds no run ({self.files[0]} is missing); start one "
-                                        "without --resume")
+                raise InputNotFoundError(f"--resume: {self.out} holds no run ({self.files[0]} is missing); start one "
+                                          "without --resume")
             return "resume"
         if not existing:
             return "new"
@@ -105,9 +107,9 @@ class RunFolder:
             return "restart"  # it failed before its first checkpoint: nothing to lose
         pending = (f"; the run an --overwrite is replacing is kept in {self.out / REPLACED} until the new one "
                    "completes") if (self.out / REPLACED).exists() else ""
-        raise FileExistsError(f"{self.out} already holds a run ({', '.join(existing)}){pending}; continue it with "
-                              f"{hint} --resume`, replace it with {hint} --overwrite` (the old run is kept until the "
-                              "new one completes), or choose another --out")
+        raise RunExistsError(f"{self.out} already holds a run ({', '.join(existing)}){pending}; continue it with "
+                             f"{hint} --resume`, replace it with {hint} --overwrite` (the old run is kept until the "
+                             "new one completes), or choose another --out")
 
     def prepare(self, mode: str, log: Callable[[str], None] = print) -> None:
         """Make the folder ready for ``mode`` (after every check has passed; on the main process only)."""

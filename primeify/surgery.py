@@ -20,11 +20,12 @@ from torch import nn
 from .attention import PrimeAttention
 from .config import PrimeConfig
 from .errors import AlreadyWrappedError, MergingError, NotWrappedError
+from .gate import CACHE_NAME, AutoGate
 from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 
 __all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
-           "prime_layers", "min_tokens_set_to", "replace_module", "check_not_merged", "MERGE_STATE"]
+           "prime_layers", "share_gate", "min_tokens_set_to", "replace_module", "check_not_merged", "MERGE_STATE"]
 
 
 @dataclass
@@ -65,7 +66,7 @@ def wrap(
         ArtifactError: before anything in ``model`` has changed.
         MergingError: the model is token-merged (`primeify.merge_tokens`): wrap first, then merge.
     """
-    from primeify.adapters import detect_adapter, get_adapter, resolve_targets
+    from primeify.adapters import find_targets
 
     from .export import read_artifact
 
@@ -80,11 +81,7 @@ def wrap(
         backbone = backbone or loaded.backbone
         config = loaded.config
     config = PrimeConfig.from_any(config)
-    adapter = get_adapter(backbone) if backbone is not None else detect_adapter(model)
-    adapter.check_model(model)
-    paths = resolve_targets(model, config.targets) if config.targets else adapter.targets(model)
-    if not paths:
-        raise ValueError(f"the {adapter.name} adapter found no target in {type(model).__name__}")
+    adapter, paths = find_targets(model, backbone, config.targets)
 
     with torch.random.fork_rng(devices=[]):
         torch.random.default_generator.manual_seed(config.seed)
@@ -103,8 +100,14 @@ def wrap(
     setattr(model, "primeify_state", WrapState(adapter.name, config, flags))  # a plain attribute: no Module or Tensor
     if loaded is not None:
         loaded.load_into(primes)
-        loaded.set_default_policy(primes)
+    share_gate(model, AutoGate(loaded.path / CACHE_NAME, loaded.mix) if loaded is not None else AutoGate())
     return model
+
+
+def share_gate(model: nn.Module, gate: AutoGate) -> None:
+    """Give every layer of ``model`` the one `AutoGate` that measures ``min_tokens: auto`` for all of them."""
+    for layer in prime_layers(model, required=True).values():
+        layer.auto_gate = gate
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -146,7 +149,7 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
 def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Module:
     """Give every layer the routing thresholds (``tau_low``, ``tau_high``): what its ``routed`` and ``soft``
     policies without thresholds of their own route at from the next forward on, the current policy included
-    (an artifact on disk: `primeify.export.set_thresholds`).
+    (an artifact on disk: `primeify.export.write_thresholds`).
 
     Args:
         model: a wrapped model.
@@ -214,7 +217,7 @@ def format_routing_report(rows: list[dict[str, Any]]) -> str:
 
 
 @contextlib.contextmanager
-def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int) -> Iterator[None]:
+def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int | str) -> Iterator[None]:
     """Temporarily give ``layers`` another ``min_tokens`` gate (0: always route; N + 1: never at N tokens)."""
     layers = list(layers)
     saved = [layer.min_tokens for layer in layers]

@@ -236,7 +236,7 @@ def test_the_layer_owns_its_runtime_settings_and_checks_them_before_changing():
     _, prime = make_layer()
     with pytest.raises(ValueError, match="absolute saliencies are probabilities"):
         prime.set_thresholds(2.0, 40.0)  # the layer's units: absolute
-    with pytest.raises(ValueError, match="min_tokens must be >= 0"):
+    with pytest.raises(ValueError, match="min_tokens must be a count >= 0"):
         prime.set_min_tokens(-1)
     assert (prime.thresholds, prime.min_tokens) == ((0.01, 0.2), 0)  # the config's initial values, unchanged
     with pytest.raises(AttributeError):

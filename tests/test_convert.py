@@ -158,7 +158,7 @@ def test_one_scene_gives_frame_disjoint_held_out_samples_and_says_so(tmp_path):
     assert "not scene-disjoint" in notes[0]
 
 
-def test_an_artifact_with_tuned_projections_loads_onto_the_original_weights(tmp_path):
+def test_an_artifact_with_tuned_projections_loads_onto_the_original_weights_and_leaves_them_alone(tmp_path):
     out = tmp_path / "tuned"
     assert main(["convert", "--backbone", "pi3", "--out", str(out), *FAST, "distill.stage2.lr=1e-2",
                  "distill.stage2.train_exact_projections=true"]) == 0
@@ -166,10 +166,18 @@ def test_an_artifact_with_tuned_projections_loads_onto_the_original_weights(tmp_
     original = resolve_teacher(adapter, record=json.loads((out / "summary.json").read_text())["teacher"])[0]
     before = {k: v.clone() for k, v in original.state_dict().items()}
     model = primeify.wrap(original, artifact=out)  # the fingerprint is of the original weights
-    meta = json.loads((out / CONFIG_NAME).read_text())
-    assert meta["tuned_base"] and all(".base.qkv." in k or ".base.proj." in k for k in meta["tuned_base"])
-    state = model.state_dict()
-    assert any(not torch.equal(state[k], before[k.replace(".base.", ".")]) for k in meta["tuned_base"])
+    assert json.loads((out / CONFIG_NAME).read_text())["config"]["tuned_projections"]
+    layers = primeify.prime_layers(model)
+    assert all(not torch.equal(layer.tuned.qkv.weight, layer.base.qkv.weight) for layer in layers.values())
+    primeify.load(model, out)  # a second load passes the fingerprint check: base is still the original
+    images = torch.rand(1, 2, 3, 28, 28)
+    with torch.no_grad():
+        primeify.set_policy(model, "exact")
+        exact = adapter.forward(model, images)
+        plain = adapter.forward(primeify.unwrap(model), images)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    for key in plain:
+        assert_close(exact[key], plain[key], rtol=0, atol=0)
 
 
 def test_an_image_the_backbone_cannot_take_is_skipped_before_training_with_its_reason(tmp_path, capsys):

@@ -115,3 +115,30 @@ def test_random_order_splits_by_the_same_counts_but_ignores_saliency():
     assert ((modes == EXACT).sum(-1) == 4).all() and ((modes == SURROGATE).sum(-1) == 4).all()
     assert (modes[:, 15] == EXACT).float().mean() < 0.6  # saliency-ordered, it would always be exact
     assert torch.equal(modes, FixedPolicy((0.5, 0.25, 0.25), order="random", seed=3).assign(s))
+
+
+def test_random_heads_are_drawn_afresh_per_layer_call_and_sample_and_reproducibly():
+    s = torch.zeros(8, 16)  # eight samples of one batch
+    first, second = FixedPolicy((0.5, 0.25, 0.25), order="random"), FixedPolicy((0.5, 0.25, 0.25), order="random")
+    a, b = first.assign(s, layer="blocks.0"), first.assign(s, layer="blocks.0")  # two calls of one layer
+    other = second.assign(s, layer="blocks.1")  # another layer's first call
+    assert len({tuple(row.tolist()) for row in a}) == 8  # every sample its own draw
+    assert not torch.equal(a, b) and not torch.equal(a, other)
+    again = FixedPolicy((0.5, 0.25, 0.25), order="random")
+    assert torch.equal(again.assign(s, layer="blocks.0"), a) and torch.equal(again.assign(s, layer="blocks.0"), b)
+    reseeded = FixedPolicy((0.5, 0.25, 0.25), order="random", seed=1)
+    assert not torch.equal(reseeded.assign(s, layer="blocks.0"), a)
+
+
+def test_random_heads_differ_between_the_layers_of_a_wrapped_model():
+    from helpers import GLOBAL_TARGETS, TinyAlternating
+
+    import primeify
+
+    model = primeify.wrap(TinyAlternating().eval(), "generic", config={"targets": GLOBAL_TARGETS})
+    primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25), order="random")
+    with torch.no_grad():
+        model(torch.randn(4, 2, 9, 32))
+    modes = [layer.last_modes for layer in primeify.prime_layers(model).values()]
+    assert len(modes) >= 2 and not all(torch.equal(m, modes[0]) for m in modes[1:])
+    assert not all(torch.equal(row, modes[0][0]) for row in modes[0][1:])  # nor the samples of one batch

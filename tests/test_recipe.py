@@ -94,3 +94,18 @@ def test_the_surgery_section_is_primeconfig_with_the_recipe_defaults_stated_once
             assert field.choices == CHOICES[key], key
     recipe = load_recipe("vggt", ["surgery.query=mean", "surgery.min_tokens=0"], backbone="vggt")
     assert PrimeConfig.from_any(recipe["surgery"]).query == "mean"  # a recipe's surgery section is a PrimeConfig
+
+
+def test_data_workers_is_auto_or_a_bounded_count_and_may_change_on_resume():
+    from primeify.runs import changed_keys
+
+    assert load_recipe("vggt")["data"]["workers"] == "auto"
+    assert load_recipe("vggt", ["data.workers=3"])["data"]["workers"] == 3
+    with pytest.raises(RecipeError) as info:
+        load_recipe("vggt", ["data.workers=some", "distill.seed=-1"])
+    assert info.value.errors == ["data.workers: 'some' is not allowed; allowed: 'auto' or a number",
+                                 "distill.seed: -1 is below the minimum 0"]  # derived seeds take no negative part
+    for bad, error in (("-1", "below the minimum 0"), ("65", "above the maximum 64"), ("true", "got bool True")):
+        with pytest.raises(RecipeError, match=f"data.workers: .*{error}"):
+            load_recipe("vggt", [f"data.workers={bad}"])
+    assert changed_keys(load_recipe("vggt"), load_recipe("vggt", ["data.workers=2"])) == []  # trains the same

@@ -109,7 +109,8 @@ def test_an_overwrite_that_fails_before_its_first_checkpoint_puts_the_old_run_ba
         raise RuntimeError("simulated crash before the first checkpoint")
 
     monkeypatch.setattr(trainer.Distiller, "fit", crash)
-    assert convert(out, "--overwrite", *FAST, "data.views=3") == 1
+    with pytest.raises(RuntimeError, match="simulated crash"):  # a crash, not a named error: it propagates
+        convert(out, "--overwrite", *FAST, "data.views=3")
     same_weights(out, finished)
     assert (out / "recipe.yaml").read_text() == (finished / "recipe.yaml").read_text() and not (out / REPLACED).exists()
 
@@ -127,7 +128,8 @@ def test_a_run_that_failed_before_any_checkpoint_can_simply_be_run_again(tmp_pat
     out = tmp_path / "retry"
     real = trainer.Distiller.fit
     monkeypatch.setattr(trainer.Distiller, "fit", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("crash")))
-    assert convert(out, *FAST) == 1
+    with pytest.raises(RuntimeError, match="crash"):
+        convert(out, *FAST)
     assert (out / "recipe.yaml").is_file() and not list(out.glob("train/checkpoint-*"))
     monkeypatch.setattr(trainer.Distiller, "fit", real)
     assert convert(out, *FAST) == 0

@@ -148,3 +148,19 @@ def test_a_static_layer_at_inference_takes_the_routed_layers_copies_with_the_sam
     graph = layer(x, pos=pos).detach()  # under autograd: the whole-tensor form torch.compile traces
     assert routed == [1]
     torch.testing.assert_close(fast, graph)
+
+
+def test_a_plan_from_samples_shorter_than_the_gate_records_the_routers_decisions():
+    import primeify
+    from primeify.adapters import get_adapter
+    from primeify.data.synthetic import SyntheticScenes
+    from primeify.static import plan_on
+
+    model = _routed_teacher()
+    layers = primeify.prime_layers(model)
+    for layer in layers.values():
+        layer.set_min_tokens(10**6)  # every sample below the gate
+    images = SyntheticScenes(1, 4, 70, 84, seed=1)[0]["images"][None]
+    plan, summary = plan_on(get_adapter("vggt").forward, model, [images])
+    assert summary["heads"]["exact"] < summary["total_heads"]  # not all exact, as the gate alone would record
+    assert all(layer.min_tokens == 10**6 for layer in layers.values())  # the gate is back after the plan

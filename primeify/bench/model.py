@@ -18,7 +18,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -180,7 +180,11 @@ def bench_model(
     """
     device_t = torch.device(device)
     swap = Swapper(model, None if merge is None else (merge, special_tokens, tokens_per_frame, merge_every))
-    min_tokens = min(layer.min_tokens for layer in swap.primes.values())
+    gates = [layer.min_tokens for layer in swap.primes.values()]
+    if any(isinstance(g, str) for g in gates):
+        raise ValueError("bench_model times given gates: set each layer's min_tokens to a count (the bench finds the "
+                         "crossover itself with calibrate=True), not 'auto'")
+    min_tokens = min(cast(list[int], gates))
     autocast = (torch.autocast(device_t.type, dtype=dtype) if dtype != torch.float32 else contextlib.nullcontext())
     rows = []
     for count in frames:

@@ -12,11 +12,12 @@ from dataclasses import dataclass
 from torch import nn
 
 from ..adapters import Adapter, get_adapter
+from ..errors import InputError
 
 __all__ = ["BenchModel", "BenchSetupError", "prepare_bench"]
 
 
-class BenchSetupError(ValueError):
+class BenchSetupError(InputError):
     """A combination of settings that cannot be measured (the command line reports it as a usage error)."""
 
 

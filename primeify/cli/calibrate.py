@@ -7,6 +7,7 @@ import json
 import sys
 from typing import Any
 
+from ..errors import InputError
 from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for
 
 __all__ = ["add_parser", "run"]
@@ -17,7 +18,7 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
     import copy
 
     from ..compare import output_errors, run_under
-    from ..export import set_static_plan
+    from ..export import write_static_plan
     from ..static import apply_plan, format_plan, plan_on
 
     by_views = {}
@@ -37,7 +38,7 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
         errors[str(views)] = {f"{policy} {key}": sum(r[key] for r in got) / len(got)
                               for policy, got in rows.items() for key in got[0]}
     record = {**summary, "views": args.static_views, "samples": args.samples, "output_errors_vs_teacher": errors}
-    set_static_plan(args.artifact, plan, record)
+    write_static_plan(args.artifact, plan, record)
     if args.json:
         print(json.dumps(record, indent=2))
     else:
@@ -53,13 +54,13 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
 def run(args: argparse.Namespace) -> int:
     from .. import wrap
     from ..calibrate import choose, explore, format_tradeoff, parse_targets
-    from ..export import set_thresholds
+    from ..export import write_thresholds
 
     if not args.target and not args.static:
         raise UsageError("give --target KEY=VALUE (thresholds for a target), --static (a static plan), or both")
     try:
         targets = parse_targets(args.target) if args.target else {}
-    except ValueError as exc:
+    except InputError as exc:
         raise UsageError(str(exc)) from None
     adapter = adapter_for(args)
     model, teacher = teacher_for(adapter, args.weights, args.artifact)
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
               f"{chosen['mix']['exact']:.3f}, AUC@30 vs teacher {chosen['auc_vs_teacher']:.4f}, AbsRel vs teacher "
               f"{chosen['abs_rel_vs_teacher']:.4f}; the artifact was left unchanged (loosen a target)", file=sys.stderr)
         return 1
-    set_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
+    write_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
     if not args.json:
         print(f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g} written to {args.artifact}")
     if args.static:  # at the thresholds just chosen

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import TYPE_CHECKING, Any, cast
+
+from ..errors import InputError
 
 if TYPE_CHECKING:
     from torch import nn
@@ -12,12 +15,12 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..data import SizedDataset
 
-__all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "min_tokens_arg", "adapter_for",
-           "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
+__all__ = ["UsageError", "floats", "fractions_arg", "ints", "positive_int", "merge_arguments", "min_tokens_arg",
+           "adapter_for", "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
 
 
-class UsageError(Exception):
-    """Bad arguments: exit code 2."""
+class UsageError(InputError):
+    """Bad arguments: exit code 2, with argparse's usage line."""
 
 
 def floats(text: str, count: int | None = None) -> tuple[float, ...]:
@@ -27,6 +30,15 @@ def floats(text: str, count: int | None = None) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
     if count is not None and len(values) != count:
         raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
+    return values
+
+
+def fractions_arg(text: str) -> tuple[float, ...]:
+    """``mean,surrogate,exact``: three shares the fixed policy takes (checked here, so that it fails before any work)."""
+    values = floats(text, 3)
+    if any(v < 0 or not math.isfinite(v) for v in values) or abs(sum(values) - 1.0) > 1e-6:
+        raise argparse.ArgumentTypeError(f"expected three non-negative numbers mean,surrogate,exact that sum to 1, "
+                                         f"got {text!r}")
     return values
 
 
@@ -72,7 +84,7 @@ def adapter_for(args: argparse.Namespace) -> Adapter:
 
     try:  # main's _check_inputs has refused a surgery-only backbone
         return cast("Adapter", get_adapter(args.backbone, preset=args.preset))
-    except ValueError as exc:
+    except InputError as exc:  # a --preset for another backbone
         raise UsageError(str(exc)) from None
 
 

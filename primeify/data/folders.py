@@ -54,6 +54,8 @@ from PIL import Image
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from ..errors import DataReadError, InputError, InputNotFoundError
+from ..seeds import derive_seed
 from .preprocess import resize
 
 __all__ = ["IMAGE_EXTENSIONS", "ImageSequences", "load_image", "collate"]
@@ -65,8 +67,8 @@ _EXPECTED = (f"a folder of images ({', '.join(IMAGE_EXTENSIONS)}), a folder of s
              f"or a {_GIF} file")
 
 
-def _video_error(path: Path) -> ValueError:
-    return ValueError(
+def _video_error(path: Path) -> InputError:
+    return InputError(
         f"{path} is a video: primeify reads only image frames and .gif files (none of its dependencies "
         f"decodes {path.suffix}). Extract the frames first, e.g. `ffmpeg -i {path} frames/%05d.jpg`, "
         f"and pass the folder.")
@@ -124,16 +126,16 @@ def _read_cameras(path: Path, names: list[str]) -> dict[str, tuple[np.ndarray, n
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from exc
+        raise InputError(f"cannot read {path}: {exc}") from exc
     cameras = {}
     for name in names:
         if name not in data:
-            raise ValueError(f"{path} has no entry for image {name!r}; every image of the scene needs "
+            raise InputError(f"{path} has no entry for image {name!r}; every image of the scene needs "
                              f'{{"intrinsics": 3x3, "extrinsics": 3x4}}')
         K = np.asarray(data[name].get("intrinsics"), dtype=np.float32)
         E = np.asarray(data[name].get("extrinsics"), dtype=np.float32)
         if K.shape != (3, 3) or E.shape not in ((3, 4), (4, 4)):
-            raise ValueError(f"{path}[{name!r}]: intrinsics must be 3x3 and extrinsics 3x4 or 4x4, "
+            raise InputError(f"{path}[{name!r}]: intrinsics must be 3x3 and extrinsics 3x4 or 4x4, "
                              f"got {K.shape} and {E.shape}")
         cameras[name] = (K, E[:3])
     return cameras
@@ -171,9 +173,9 @@ class ImageSequences(Dataset):
                  preprocess: Callable[[Tensor], Tensor] | None = None, samples_per_scene: int | None = None,
                  check_size: Callable[[int, int], str | None] | None = None) -> None:
         if sampling not in ("stride", "random"):
-            raise ValueError(f"sampling must be 'stride' or 'random', got {sampling!r}")
+            raise InputError(f"sampling must be 'stride' or 'random', got {sampling!r}")
         if views < 1 or stride < 1 or (samples_per_scene is not None and samples_per_scene < 1):
-            raise ValueError(f"views, stride and samples_per_scene must be >= 1, "
+            raise InputError(f"views, stride and samples_per_scene must be >= 1, "
                              f"got {views}, {stride}, {samples_per_scene}")
         self.root, self.views, self.sampling, self.stride, self.seed = Path(root), views, sampling, stride, seed
         self.preprocess, self.check_size = preprocess, check_size
@@ -187,13 +189,13 @@ class ImageSequences(Dataset):
     def _discover(self) -> list[_Scene]:
         root = self.root
         if not root.exists():
-            raise FileNotFoundError(f"{root} does not exist; expected {_EXPECTED}")
+            raise InputNotFoundError(f"{root} does not exist; expected {_EXPECTED}")
         if root.is_file():
             if root.suffix.lower() == _GIF:
                 return [self._gif_scene(root, root.name)]
             if root.suffix.lower() in _VIDEOS:
                 raise _video_error(root)
-            raise ValueError(f"{root} is a file; expected {_EXPECTED}")
+            raise InputError(f"{root} is a file; expected {_EXPECTED}")
         if _listdir(root, IMAGE_EXTENSIONS):
             return [self._folder_scene(root, root.name)]
         scenes = []
@@ -206,7 +208,7 @@ class ImageSequences(Dataset):
         if not scenes and videos:
             raise _video_error(videos[0])
         if not scenes:
-            raise FileNotFoundError(f"{root} holds no images, neither directly nor in its sub-folders; "
+            raise InputNotFoundError(f"{root} holds no images, neither directly nor in its sub-folders; "
                                     f"expected {_EXPECTED}")
         if videos:
             warnings.warn(f"ignoring {len(videos)} video file(s) in {root} ({videos[0].name}, ...): extract their "
@@ -248,7 +250,7 @@ class ImageSequences(Dataset):
             scene.depth_dir = folder / "depth"
             missing = [p.name for p, _ in frames if not (scene.depth_dir / f"{p.stem}.npy").is_file()]
             if missing:
-                raise FileNotFoundError(f"{scene.depth_dir} has no depth for {len(missing)} image(s), e.g. "
+                raise InputNotFoundError(f"{scene.depth_dir} has no depth for {len(missing)} image(s), e.g. "
                                         f"{missing[0]} (expected {Path(missing[0]).stem}.npy)")
         return scene
 
@@ -266,7 +268,7 @@ class ImageSequences(Dataset):
         rule = f" with stride {self.stride}" if self.sampling == "stride" and self.stride > 1 else ""
         if len(short) == len(scenes):
             found = ", ".join(f"{s.name!r}: {len(s.frames)} readable frame(s)" for s in short)
-            raise ValueError(f"no scene under {self.root} has enough frames for views={self.views}{rule} ({found})")
+            raise InputError(f"no scene under {self.root} has enough frames for views={self.views}{rule} ({found})")
         for s in short:
             warnings.warn(f"skipping scene {s.name!r}: {len(s.frames)} readable frame(s), "
                           f"too few for views={self.views}{rule}", stacklevel=3)
@@ -279,8 +281,7 @@ class ImageSequences(Dataset):
             kept = list(range(0, n, self.stride))
             windows = [kept[i:i + self.views] for i in range(0, len(kept) - self.views + 1, self.views)]
             return windows[:limit]
-        state = int(np.random.SeedSequence([self.seed, scene_index]).generate_state(1)[0])
-        g = torch.Generator().manual_seed(state)
+        g = torch.Generator().manual_seed(derive_seed("folder-frames", seed=self.seed, scene=scene_index))
         count = limit if limit is not None else max(1, n // self.views)
         return [sorted(torch.randperm(n, generator=g)[:self.views].tolist()) for _ in range(count)]
 
@@ -302,7 +303,7 @@ class ImageSequences(Dataset):
                     scene.bad.add(i)
                     spare = [k for k in range(len(scene.frames)) if k not in scene.bad and k not in indices]
                     if not spare:
-                        raise RuntimeError(f"scene {scene.name!r} has too few decodable frames for views={self.views}")
+                        raise DataReadError(f"scene {scene.name!r} has too few decodable frames for views={self.views}")
                     i = indices[j] = min(spare, key=lambda k: abs(k - indices[j]))
         order = sorted(range(len(indices)), key=indices.__getitem__)  # a replacement may break the order
         return [indices[j] for j in order], [images[j] for j in order]
@@ -336,10 +337,10 @@ class ImageSequences(Dataset):
                 file = scene.depth_dir / f"{path.stem}.npy"
                 d = np.load(file, allow_pickle=False).astype(np.float32)
                 if d.shape != tuple(image.shape[-2:]):
-                    raise ValueError(f"{file} is {d.shape}, but its image {path.name} is {tuple(image.shape[-2:])}")
+                    raise InputError(f"{file} is {d.shape}, but its image {path.name} is {tuple(image.shape[-2:])}")
                 depth.append(torch.from_numpy(d))
             if len({d.shape for d in depth}) > 1:
-                raise ValueError(f"scene {scene.name!r}: frames of different sizes cannot stack their depth maps")
+                raise InputError(f"scene {scene.name!r}: frames of different sizes cannot stack their depth maps")
             depth_t = torch.stack(depth)
             out["valid"] = torch.isfinite(depth_t) & (depth_t > 0)
             out["depth"] = torch.where(out["valid"], depth_t, 0.0)
@@ -350,13 +351,13 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """Batch samples for a DataLoader: tensors stacked to (B, S, ...), other values in lists.
 
     Raises:
-        ValueError: the samples have different keys (ground truth in some scenes only) or a
+        InputError (a ValueError): the samples have different keys (ground truth in some scenes only) or a
             tensor of different shapes (e.g. depth at different resolutions).
     """
     keys = list(samples[0])
     for sample in samples[1:]:
         if set(sample) != set(keys):
-            raise ValueError(f"samples differ in keys ({sorted(set(keys) ^ set(sample))}): give every scene "
+            raise InputError(f"samples differ in keys ({sorted(set(keys) ^ set(sample))}): give every scene "
                              f"the same ground truth, or use batch_size=1")
     batch: dict[str, Any] = {}
     for key in keys:
@@ -364,7 +365,7 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
         if isinstance(values[0], Tensor):
             shapes = sorted({tuple(v.shape) for v in values})
             if len(shapes) > 1:
-                raise ValueError(f"cannot batch {key!r} of shapes {shapes}: use batch_size=1 or a preprocess "
+                raise InputError(f"cannot batch {key!r} of shapes {shapes}: use batch_size=1 or a preprocess "
                                  f"that gives every scene one size")
             batch[key] = torch.stack(values)
         else:

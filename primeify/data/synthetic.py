@@ -41,6 +41,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from ..errors import InputError
+
 __all__ = ["Scene", "sample_scene", "sample_cameras", "render", "SyntheticScenes", "SURFACE_FLOOR", "SURFACE_WALLS",
            "SURFACE_OBJECTS"]
 
@@ -329,7 +331,7 @@ class SyntheticScenes(Dataset):
                  pan: tuple[float, float] = (0.0, 0.0), spheres: tuple[int, int] = (1, 3),
                  boxes: tuple[int, int] = (1, 3), shuffle: bool = False) -> None:
         if num_scenes < 1 or views < 1 or height < 1 or width < 1:
-            raise ValueError(f"num_scenes, views, height and width must be >= 1, "
+            raise InputError(f"num_scenes, views, height and width must be >= 1, "
                              f"got {num_scenes}, {views}, {height}, {width}")
         self.num_scenes, self.views, self.height, self.width, self.seed = num_scenes, views, height, width, seed
         self.fov, self.sweep, self.pan, self.spheres, self.boxes = fov, sweep, pan, spheres, boxes

@@ -11,32 +11,36 @@ the exact branches' projections) are fine-tuned together, the routers frozen as 
 model run under the ``exact`` policy on the same batch (``target: outputs``); or each wrapped layer's output
 matches the teacher's output of that layer (``layers``); or both. The loss per tensor is the
 mean squared error divided by the teacher tensor's variance, so that outputs of every scale
-count alike. With ``train_exact_projections`` the wrapped layers' q/k/v and output projections
-are tuned too (off by default: the base model stays untouched).
+count alike. With ``train_exact_projections`` the routed path's own copies of the q/k/v and output
+projections (`primeify.tuned`) are tuned too; the base model is never changed, so the teacher pass is
+the original model under the ``exact`` policy.
 
 Mean pooling needs no training; export adds it by thresholds. Data order is a function of
-(seed, stage, epoch) and each sample's surrogate dropout of (seed, stage, micro-batch, sample), so
-a run resumed from a checkpoint replays exactly the batches an uninterrupted run would have seen,
-and a batch split over any number of processes that divides it trains as on one process (up to the
-float rounding of the gradient all-reduce).
+(seed, stage, epoch) and each sample's surrogate dropout of (seed, stage, micro-batch, sample) (seeds from
+`primeify.seeds.derive_seed`); ``workers`` loader processes only read the samples of that order ahead of the
+step. So a run resumed from a checkpoint replays exactly the batches an uninterrupted run would have seen,
+with any number of workers, and a batch split over any number of processes that divides it trains as on one
+process (up to the float rounding of the gradient all-reduce).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
 
 from ..attention import PrimeAttention
-from ..dropout import derive_seed
 from ..policy import ALL_MODES, BINARY, PAPER_STAGE2
+from ..seeds import derive_seed
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
     append_jsonl,
@@ -111,10 +115,15 @@ class Distiller:
         out_dir: where checkpoints and ``log.jsonl`` go.
         batch_size: samples per optimizer micro-step, over all processes together.
         accelerator: an `accelerate.Accelerator`; one is made (mixed precision per the recipe) if None.
+        workers: loader processes per training process that read the samples ahead of the step (0: the step's
+            own thread reads them), or ``"auto"`` (the recipe's ``data.workers``, see `_resolve_workers`). With
+            workers the dataset must pickle where processes start by spawning (not Linux's fork), and a sample
+            must be a function of its index (as `SyntheticScenes` and `ImageSequences` are), not of a global RNG.
     """
 
     def __init__(self, model: nn.Module, forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], dataset: SizedDataset,
-                 distill: dict[str, Any], out_dir: str | Path, *, batch_size: int = 1, accelerator: Any = None) -> None:
+                 distill: dict[str, Any], out_dir: str | Path, *, batch_size: int = 1, accelerator: Any = None,
+                 workers: int | str = 0) -> None:
         if not prime_layers(model):
             raise ValueError("Distiller needs a wrapped model: call primeify.wrap(model) first")
         self.forward_fn, self.dataset, self.cfg = forward, dataset, distill
@@ -124,14 +133,16 @@ class Distiller:
         if batch_size % world:
             raise ValueError(f"batch size {batch_size} is not divisible by the {world} processes")
         self.batch_size, self.local_batch = batch_size, batch_size // world
+        self.workers = _resolve_workers(workers, self.accelerator.device)
         self.batches_per_epoch = len(dataset) // batch_size
         if self.batches_per_epoch == 0:
             raise ValueError(f"{len(dataset)} training samples are fewer than one batch of {batch_size}")
         self.log_file = self.out_dir / "log.jsonl"
         self.raw_model = model
-        # The teacher of stage 2 is the original model: with tuned projections its own q/k/v and output
-        # projections are swapped back in for the teacher pass. Taken here, before a resume loads tuned ones.
-        self.original_projections = {name: p.detach().clone() for name, p in self.projections().items()}
+        if distill["stage2"]["train_exact_projections"] and not self.projections():
+            raise ValueError("distill.stage2.train_exact_projections needs layers with projections of their own: wrap the "
+                             "model with config={'tuned_projections': True, ...}")
+        _float32_masters(prime_layers(model))
 
     # -- schedule ----------------------------------------------------------------------------------
     def stage_steps(self, stage: str) -> int:
@@ -143,18 +154,33 @@ class Distiller:
     def _indices(self, stage: str, micro: int) -> list[int]:
         """This process's sample indices for micro-batch ``micro`` of ``stage``."""
         epoch, position = divmod(micro, self.batches_per_epoch)
-        g = torch.Generator().manual_seed(self.cfg["seed"] * 1009 + STAGES.index(stage) * 101 + epoch)
+        g = torch.Generator().manual_seed(derive_seed("data-order", seed=self.cfg["seed"], stage=STAGES.index(stage),
+                                                      epoch=epoch))
         order = torch.randperm(len(self.dataset), generator=g).tolist()
         batch = order[position * self.batch_size:(position + 1) * self.batch_size]
         rank = self.accelerator.process_index
         return batch[rank * self.local_batch:(rank + 1) * self.local_batch]
+
+    def _batches(self, stage: str, start: int, stop: int) -> Generator[tuple[list[int], Tensor], None, None]:
+        """This process's micro-batches ``start`` to ``stop`` of ``stage``, in `_indices` order: (dataset indices,
+        images (b, S, 3, H, W) on the accelerator), read by the workers ahead of the step."""
+        cuda = self.accelerator.device.type == "cuda"
+        # The loader draws its workers' base seed from ``generator``: without one it would draw from the global
+        # RNG, which checkpoints restore, and a run with workers would train differently from one without.
+        generator = torch.Generator().manual_seed(derive_seed("data-workers", seed=self.cfg["seed"],
+                                                              stage=STAGES.index(stage)))
+        loader = DataLoader(_Images(self.dataset), batch_sampler=(self._indices(stage, m) for m in range(start, stop)),
+                            num_workers=self.workers, collate_fn=_stack, pin_memory=cuda, generator=generator)
+        for indices, images in loader:
+            yield indices, images.to(self.accelerator.device, non_blocking=cuda)
 
     @contextlib.contextmanager
     def _sample_dropout(self, layers: dict[str, PrimeAttention], stage: str, micro: int, indices: list[int]) -> Any:
         """Within: each sample's surrogate dropout is drawn from (seed, stage, micro-batch, dataset index, layer),
         so a batch split over any number of processes drops out as on one, whatever the global RNG holds."""
         for n, layer in enumerate(layers.values()):
-            layer.dropout_seeds = [derive_seed(self.cfg["seed"], STAGES.index(stage), micro, i, n) for i in indices]
+            layer.dropout_seeds = [derive_seed("surrogate-dropout", seed=self.cfg["seed"], stage=STAGES.index(stage),
+                                               micro=micro, sample=i, layer=n) for i in indices]
         try:
             yield
         finally:
@@ -177,8 +203,8 @@ class Distiller:
         captured: dict[str, list[Tensor]] = {path: [] for path in layers}
         hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured[p].append(out)) for path, layer in layers.items()]
         try:
-            set_policy(self.raw_model, "exact")
-            with torch.no_grad(), self.originals():
+            set_policy(self.raw_model, "exact")  # the original model itself: tuned projections are the student's only
+            with torch.no_grad():
                 teacher = self.forward_fn(model, images)
             set_policy(self.raw_model, "soft", temperature=self.cfg["stage2"]["temperature"], modes=self._stage2_modes(layers))
             student = self.forward_fn(model, images)
@@ -202,36 +228,24 @@ class Distiller:
         return ALL_MODES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
 
     def projections(self) -> dict[str, nn.Parameter]:
-        """The wrapped layers' q/k/v and output projection parameters (stage 2 may tune them), by model name."""
-        if not self.cfg["stage2"]["train_exact_projections"]:
-            return {}
-        return {f"{path}.base.{module}.{name}": p for path, layer in prime_layers(self.raw_model).items()
-                for module in ("qkv", "proj") for name, p in getattr(layer.base, module).named_parameters()}
-
-    @contextlib.contextmanager
-    def originals(self) -> Any:
-        """Within: the projections hold the original weights (the teacher's); after, the tuned ones again."""
-        params = self.projections()
-        tuned = {name: p.detach().clone() for name, p in params.items()}
-        with torch.no_grad():
-            for name, p in params.items():
-                p.copy_(self.original_projections[name])
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for name, p in params.items():
-                    p.copy_(tuned[name])
+        """The routed path's tuned q/k/v and output projections (`primeify.tuned`), which stage 2 trains, by model name;
+        empty unless the layers were built with ``tuned_projections``."""
+        return {f"{path}.{name}": p for path, layer in prime_layers(self.raw_model).items()
+                for name, p in layer.prime_parameters().items() if name.startswith("tuned.")}
 
     def _trainable(self, stage: str, layers: dict[str, PrimeAttention]) -> list[nn.Parameter]:
         """Stage 1: routers and surrogates. Stage 2, as the paper: the surrogate and exact branches (the
         projections when asked), the routers frozen, so thresholds calibrated before it keep their meaning."""
         routers = stage == "stage1" or self.cfg["stage2"]["train_routers"]
-        params = [p for layer in layers.values() for name, p in layer.prime_parameters().items()
-                  if (routers if name.startswith("router.") else layer.surrogate.learns)]
-        if stage == "stage2":
-            params += list(self.projections().values())
-        return params
+
+        def trains(layer: PrimeAttention, name: str) -> bool:
+            if name.startswith("router."):
+                return routers
+            if name.startswith("surrogate."):
+                return layer.surrogate.learns
+            return stage == "stage2" and self.cfg["stage2"]["train_exact_projections"]  # the tuned projections
+
+        return [p for layer in layers.values() for name, p in layer.prime_parameters().items() if trains(layer, name)]
 
     # -- the loop ----------------------------------------------------------------------------------
     def fit(self, resume: str | Path | None = None, before_stage: Callable[[str], None] | None = None) -> list[StageSummary]:
@@ -295,9 +309,8 @@ class Distiller:
         for p in params:
             p.requires_grad_(True)
         # Every weight distillation trains, in every checkpoint: stage 2 freezes the routers stage 1 trained.
-        saved: dict[str, Tensor] = {
-            **{f"{path}.{n}": p for path, layer in layers.items() for n, p in layer.prime_parameters().items()},
-            **self.projections()}
+        saved: dict[str, Tensor] = {f"{path}.{n}": p for path, layer in layers.items()
+                                    for n, p in layer.prime_parameters().items()}
         total = self.stage_steps(stage)
         optimizer = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         schedule = warmup_cosine(optimizer, cfg["warmup_steps"], total)
@@ -328,30 +341,33 @@ class Distiller:
         offset = self._stage_offset(stage)
         began = time.perf_counter() - seconds
         bar = Progress(run.total, start, stage, disable=not acc.is_main_process)
-        for step in range(start, run.total):
-            terms = self._train_step(run, step)
-            history = [*history[-9:], terms]  # the last 10 steps, for the summary
-            global_step = offset + step + 1
-            bar.update(1)
-            bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items()})
-            if acc.is_main_process and global_step % self.cfg["log_every"] == 0:
-                append_jsonl(self.log_file, {"stage": stage, "step": step + 1, "global_step": global_step,
-                                             "lr": run.schedule.get_last_lr()[0], "time": time.perf_counter() - began,
-                                             **terms})
-            if global_step % self.cfg["checkpoint_every"] == 0 or step + 1 == run.total:
-                self._checkpoint(run, step + 1, global_step, history, time.perf_counter() - began, done)
+        accum = self.cfg[stage]["grad_accum"]  # micro-batches per step
+        # closing: the workers stop with the stage, also when a step raises
+        with contextlib.closing(self._batches(stage, start * accum, run.total * accum)) as batches:
+            for step in range(start, run.total):
+                terms = self._train_step(run, step, batches)
+                history = [*history[-9:], terms]  # the last 10 steps, for the summary
+                global_step = offset + step + 1
+                bar.update(1)
+                bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items()})
+                if acc.is_main_process and global_step % self.cfg["log_every"] == 0:
+                    append_jsonl(self.log_file, {"stage": stage, "step": step + 1, "global_step": global_step,
+                                                 "lr": run.schedule.get_last_lr()[0], "time": time.perf_counter() - began,
+                                                 **terms})
+                if global_step % self.cfg["checkpoint_every"] == 0 or step + 1 == run.total:
+                    self._checkpoint(run, step + 1, global_step, history, time.perf_counter() - began, done)
         bar.close()
         return _summarise(stage, run.total, history, time.perf_counter() - began)
 
-    def _train_step(self, run: _StageRun, step: int) -> dict[str, float]:
-        """One optimizer step over ``grad_accum`` micro-batches; the batch's loss terms (over all processes)."""
+    def _train_step(self, run: _StageRun, step: int, batches: Iterator[tuple[list[int], Tensor]]) -> dict[str, float]:
+        """One optimizer step over ``grad_accum`` micro-batches, taken from ``batches`` (`_batches` from this
+        step's first micro-batch on); the batch's loss terms (over all processes)."""
         acc, cfg = self.accelerator, self.cfg[run.stage]
         loss_fn = self._stage1_loss if run.stage == "stage1" else self._stage2_loss
         sums: dict[str, Tensor] = {}
         for micro in range(cfg["grad_accum"]):
             index = step * cfg["grad_accum"] + micro  # of the micro-batch in the stage
-            indices = self._indices(run.stage, index)
-            images = torch.stack([self.dataset[i]["images"] for i in indices]).to(acc.device)
+            indices, images = next(batches)  # micro-batch ``index``: the dropout is keyed by these dataset indices
             sync = micro == cfg["grad_accum"] - 1
             with (contextlib.nullcontext() if sync else acc.no_sync(run.model)), acc.autocast(), \
                     self._sample_dropout(run.layers, run.stage, index, indices):
@@ -397,6 +413,57 @@ def _summarise(stage: str, steps: int, history: list[dict[str, float]], seconds:
 def _next_stage(stage: str) -> str:
     index = STAGES.index(stage) + 1
     return STAGES[index] if index < len(STAGES) else "done"
+
+
+def _float32_masters(layers: dict[str, PrimeAttention]) -> None:
+    """Make every weight distillation trains float32 (as `primeify.wrap` builds them; a model cast after wrapping
+    casts them too): AdamW's updates of bfloat16 weights round away. Mixed precision comes from autocast."""
+    with torch.no_grad():
+        for layer in layers.values():
+            for param in layer.prime_parameters().values():
+                if param.is_floating_point() and param.dtype != torch.float32:
+                    param.data = param.data.float()
+
+
+class _Images(Dataset):
+    """A dataset's images with their index: the workers read and send only what a step uses."""
+
+    def __init__(self, dataset: SizedDataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> tuple[int, Tensor]:
+        return index, self.dataset[index]["images"]
+
+
+def _stack(samples: list[tuple[int, Tensor]]) -> tuple[list[int], Tensor]:
+    """A micro-batch: its dataset indices and its images stacked to (b, S, 3, H, W)."""
+    return [i for i, _ in samples], torch.stack([images for _, images in samples])
+
+
+def _resolve_workers(workers: int | str, device: torch.device) -> int:
+    """Loader processes per training process for ``workers`` (a count, or ``"auto"``).
+
+    ``auto``: none when training on the CPU, where the step's threads already use every core and reading a
+    sample is cheap beside the step; on an accelerator, the cores this process may use (shared with the other
+    training processes on the machine) less one for the training loop, at most 4 (enough to decode and render
+    ahead of a step; each worker holds ``prefetch_factor`` batches).
+
+    Args:
+        workers: the recipe's ``data.workers``.
+        device: the device the training runs on.
+    """
+    if isinstance(workers, int) and not isinstance(workers, bool) and workers >= 0:
+        return workers
+    if workers != "auto":
+        raise ValueError(f"workers must be a count >= 0 or 'auto', got {workers!r}")
+    if device.type == "cpu":
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    per_process = cores // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun's processes on this machine
+    return max(0, min(4, per_process - 1))
 
 
 def _make_accelerator(mixed_precision: str) -> Any:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from torch import nn
 
-from ..errors import NoBuiltinModelError
+from ..errors import InputNotFoundError, NoBuiltinModelError
 from .card import describe_teacher, is_teacher_dir, load_teacher, shipped_teacher_dir
 
 if TYPE_CHECKING:
@@ -47,7 +47,7 @@ def resolve_teacher(adapter: SurgeryAdapter, weights: str | Path | None = None, 
         if kind == "trained" and weights is None:  # the shipped teacher
             return _shipped(adapter)
         if weights is None:
-            raise FileNotFoundError("the artifact was distilled from a checkpoint it does not name; pass --weights")
+            raise InputNotFoundError("the artifact was distilled from a checkpoint it does not name; pass --weights")
     if weights is not None:
         if is_teacher_dir(weights):
             model, card = load_teacher(weights, adapter.name)
@@ -64,7 +64,7 @@ def resolve_teacher(adapter: SurgeryAdapter, weights: str | Path | None = None, 
 def _shipped(adapter: Adapter) -> tuple[nn.Module, dict[str, Any]]:
     folder = shipped_teacher_dir(adapter.name)
     if folder is None:
-        raise FileNotFoundError(f"this primeify ships no trained {adapter.name} teacher; pass --weights")
+        raise InputNotFoundError(f"this primeify ships no trained {adapter.name} teacher; pass --weights")
     model, card = load_teacher(folder, adapter.name)
     return model, {**_trained(card), "weights": None, "description": describe_teacher(card)}
 

@@ -37,6 +37,7 @@ from ..distill.checkpoint import (
     truncate_jsonl,
 )
 from ..distill.schedule import warmup_cosine_factor
+from ..errors import InputError, InputNotFoundError
 from .config import scene_options
 from .losses import pi3_loss, vggt_loss
 from .matching import AttentionTaps, patch_correspondences
@@ -90,7 +91,7 @@ class TeacherTrainer:
         self.accelerator = accelerator or Accelerator(mixed_precision=cfg["train"]["mixed_precision"], cpu=not gpu)
         world, batch = self.accelerator.num_processes, cfg["data"]["batch_size"]
         if batch % world:
-            raise ValueError(f"data.batch_size {batch} is not divisible by the {world} processes")
+            raise InputError(f"data.batch_size {batch} is not divisible by the {world} processes")
         self.local = batch // world
         self.raw_model = model
         self.loss_fn = _LOSSES[cfg["backbone"]]
@@ -161,7 +162,7 @@ class TeacherTrainer:
         if resume:
             path = latest_checkpoint(self.out_dir)
             if path is None:
-                raise FileNotFoundError(f"--resume: no complete checkpoint in {self.out_dir}")
+                raise InputNotFoundError(f"--resume: no complete checkpoint in {self.out_dir}")
             loaded = load_checkpoint(path, acc.process_index)
             self.raw_model.load_state_dict(loaded["weights"])
             optimizer.load_state_dict(loaded["optimizer"])

@@ -27,11 +27,12 @@ def assert_same_weights(a, b, atol=1e-6):
         assert_close(a[key], b[key], atol=atol, rtol=0, msg=key)
 
 
-def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path):
-    reference = run(tmp_path / "uninterrupted", "--steps", "8")
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path, workers):
+    reference = run(tmp_path / "uninterrupted", "--steps", "8")  # read on the training thread
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, str(SCRIPT), str(out), "--steps", "8", "--step-delay", "0.2"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, str(SCRIPT), str(out), "--steps", "8", "--step-delay", "0.2",
+                             "--workers", workers], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while not (out / "checkpoint-4" / "trainer_state.json").exists():
         assert proc.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
@@ -39,18 +40,20 @@ def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "final.safetensors").exists()
-    resumed = run(out, "--steps", "8", "--resume", "latest")
+    resumed = run(out, "--steps", "8", "--resume", "latest", "--workers", workers)
     assert_same_weights(resumed, reference)
     lines = (out / "log.jsonl").read_text().splitlines()
     assert len(lines) == 8 + 4  # each step logged once, even the replayed ones
 
 
-def test_two_gloo_processes_match_one_on_the_same_global_batch(tmp_path):
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_two_gloo_processes_match_one_on_the_same_global_batch(tmp_path, workers):
     if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
         pytest.fail("torchrun (from torch) is missing")
     torchrun = str(Path(sys.executable).parent / "torchrun")
     one = run(tmp_path / "one", "--steps", "4")  # with the default dropout, drawn per sample
-    two = run(tmp_path / "two", "--steps", "4", launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
+    two = run(tmp_path / "two", "--steps", "4", "--workers", workers,  # each process reads its share of the batch
+              launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
     assert (tmp_path / "two" / "processes.txt").read_text() == "2"  # really one run on two processes
     assert_same_weights(two, one, atol=1e-5)  # up to the float rounding of gloo's gradient all-reduce
 

@@ -1,4 +1,4 @@
-"""A tiny distillation run for the trainer tests: ``python train_tiny.py OUT [--resume latest]``.
+"""A tiny distillation run for the trainer tests: ``python train_tiny.py OUT [--resume latest] [--workers N]``.
 
 Runs under one process or under ``torchrun --nproc_per_node 2`` (gloo), writes the final router
 and surrogate weights to OUT/final.safetensors.
@@ -38,6 +38,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--target", default="both")
     parser.add_argument("--step-delay", type=float, default=0.0, help="seconds of sleep per forward (kill tests)")
+    parser.add_argument("--workers", type=int, default=0, help="data loader processes per training process")
     args = parser.parse_args()
     torch.manual_seed(0)
     model = TinyAlternating().eval()
@@ -51,7 +52,7 @@ def main() -> None:
         time.sleep(args.step_delay)
         return {"out": m(x)}
 
-    distiller = Distiller(model, forward, Tokens(), recipe["distill"], args.out, batch_size=2)
+    distiller = Distiller(model, forward, Tokens(), recipe["distill"], args.out, batch_size=2, workers=args.workers)
     summaries = distiller.fit(resume=args.resume)
     if distiller.accelerator.is_main_process:
         weights = {n: p.detach().contiguous() for n, p in model.named_parameters() if ".router." in n or ".surrogate." in n}

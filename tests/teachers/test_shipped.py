@@ -1,13 +1,17 @@
 """The shipped trained teachers: they load, match their cards, and clearly do geometry on held-out scenes."""
 
 import json
+from unittest import mock
 
 import pytest
+import torch
 
 from primeify.adapters import get_adapter
 from primeify.cli import main
+from primeify.data import SyntheticScenes, synthetic
 from primeify.teachers import evaluate_teacher, load_teacher, pretrained, read_card, shipped_teacher_dir, teacher_config
 from primeify.teachers.config import saved_teacher_config
+from primeify.teachers.trainer import total_steps, training_batch
 
 BACKBONES = ["vggt", "pi3"]
 
@@ -54,10 +58,64 @@ def test_the_card_s_command_trains_the_shipped_teacher_from_the_default_one(back
         link, source = init, init["backbone"]
 
 
+def training_configs(card: dict) -> list[dict]:
+    """The configuration of every run that trained the weights of ``card``: its own, then its train.init chain's
+    (a shipped teacher in the chain: its card's own chain)."""
+    configs, link = [saved_teacher_config(card["config"])], card["training"]
+    while (init := link.get("init")) is not None:
+        shipped = read_card(shipped_teacher_dir(init["backbone"]))
+        if init["sha256"] == shipped["weights"]["sha256"]:
+            return configs + training_configs(shipped)
+        prefix = f"primeify teacher train --backbone {init['backbone']} --out DIR"
+        configs.append(teacher_config(init["backbone"], init["command"].removeprefix(prefix).split()))
+        link = init
+    return configs
+
+
+def drawn_generators(draw, expected: int) -> set[int]:
+    """The seeds of the generators that the scenes of ``draw()`` are drawn from, through SyntheticScenes as it is.
+
+    A scene and its cameras come from its generator alone (`SyntheticScenes`), so two scenes are the same one
+    exactly when their generators' seeds are. Geometry, cameras and rendering are stubbed out: only which scenes
+    are drawn is computed (tens of thousands in a second)."""
+    seeds: list[int] = []
+
+    def scene(g, *args):
+        seeds.append(g.initial_seed())
+
+    def cameras(g, views, *args):
+        return torch.zeros(views, 3, 3), torch.zeros(views, 3, 4)
+
+    with mock.patch.object(synthetic, "sample_scene", scene), mock.patch.object(synthetic, "sample_cameras", cameras), \
+            mock.patch.object(synthetic, "render", lambda *args: {k: torch.zeros(0) for k in ("images", "depth",
+                                                                                            "world_points", "valid")}):
+        draw()
+    assert len(seeds) == expected  # every scene drawn went through the stub: none was missed
+    return set(seeds)
+
+
+def trained_generators(cfg: dict) -> set[int]:
+    """The generators of the scenes that a run of ``cfg`` trains on, every step's, as `TeacherTrainer.fit` draws them."""
+    data, phase, steps = cfg["data"], cfg["camera_phase"], total_steps(cfg)
+
+    def run():
+        for step in range(steps):
+            training_batch(data, step, range(data["batch_size"]),
+                           min(phase["max_views"], data["max_views"]) if step < phase["steps"] else None)
+
+    return drawn_generators(run, steps * data["batch_size"])
+
+
 def test_held_out_scenes_are_not_training_scenes():
+    # the evaluation's scenes are none of those any training step of the shipped weights drew, in any run of the chain
     for backbone in BACKBONES:
-        data = load_teacher(shipped_teacher_dir(backbone))[1]["config"]["data"]
-        assert data["held_out_seed"] != data["seed"]
+        card = read_card(shipped_teacher_dir(backbone))
+        data, count = card["config"]["data"], card["config"]["data"]["held_out_scenes"]
+        scenes = SyntheticScenes(count, 8, data["height"], data["width"], seed=data["held_out_seed"])  # as evaluated
+        held_out = drawn_generators(lambda: [scenes[i] for i in range(count)], count)
+        assert len(held_out) == count  # distinct scenes
+        for cfg in training_configs(card):
+            assert not held_out & trained_generators(cfg), (backbone, cfg["name"])
 
 
 def test_pretrained_and_eval_without_an_artifact_use_the_shipped_teacher(capsys):
