@@ -47,10 +47,10 @@ from .spec import AttentionSpec
 from .surgery import (
     apply_thresholds,
     format_routing_report,
-    policy_set,
     prime_layers,
     routing_report,
     set_policy,
+    temporary_policy,
     unwrap,
     wrap,
 )
@@ -62,7 +62,7 @@ __all__ = [
     "wrap",
     "unwrap",
     "set_policy",
-    "policy_set",
+    "temporary_policy",
     "apply_thresholds",
     "routing_report",
     "format_routing_report",

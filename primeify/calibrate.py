@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from .compare import add_counts, heads_per_mode, run_under
 from .errors import InputError
 from .evaluate.metrics import depth_metrics, pose_metrics
-from .surgery import apply_thresholds, min_tokens_set_to, policy_set, prime_layers
+from .surgery import apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
 
 if TYPE_CHECKING:
     from .adapters import Adapter
@@ -64,7 +64,7 @@ def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Te
     device = next(model.parameters()).device
     found = []
     # Saliencies of every sample, however short.
-    with policy_set(model, "exact", observe=True), min_tokens_set_to(layers, 0):
+    with temporary_policy(model, "exact", observe=True), min_tokens_set_to(layers, 0):
         for images in batches:
             forward(model, images.to(device))
             found += [cast(Tensor, layer.last_saliency).flatten().float().cpu() for layer in layers]  # observed

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from .policy import MODE_NAMES
-from .surgery import mode_counts, policy_set, prime_layers
+from .surgery import mode_counts, prime_layers, temporary_policy
 
 __all__ = ["Pass", "run_under", "output_errors", "relative_error", "add_counts", "heads_per_mode"]
 
@@ -50,7 +50,7 @@ def run_under(forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], model: 
     hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured.__setitem__(p, out))
              for path, layer in layers.items()]
     try:
-        with policy_set(model, policy, **kwargs):
+        with temporary_policy(model, policy, **kwargs):
             outputs = forward(model, images)
             modes = mode_counts(model)
     finally:

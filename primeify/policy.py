@@ -39,7 +39,6 @@ __all__ = [
     "SURROGATE",
     "EXACT",
     "MODE_NAMES",
-    "ALL_MODES",
     "BINARY",
     "PAPER_STAGE2",
     "ExactPolicy",
@@ -77,7 +76,6 @@ class ExactPolicy:
     name: ClassVar[str] = "exact"
 
 
-ALL_MODES = MODE_NAMES
 BINARY = ("mean", "exact")  # the paper's binary-routing ablation: no surrogate
 PAPER_STAGE2 = ("surrogate", "exact")  # the paper's stage-2 mixture: mean pooling comes in at export
 
@@ -134,12 +132,12 @@ class _ThresholdPolicy:
 class RoutedPolicy(_ThresholdPolicy):
     """``modes=BINARY`` routes every head below ``tau_high`` to mean pooling (no surrogate)."""
 
-    modes: tuple[str, ...] = ALL_MODES
+    modes: tuple[str, ...] = MODE_NAMES
     name: ClassVar[str] = "routed"
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, BINARY)))
+        object.__setattr__(self, "modes", _check_modes(self.modes, (MODE_NAMES, BINARY)))
 
     def assign(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
         """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation.
@@ -174,14 +172,14 @@ class SoftPolicy(_ThresholdPolicy):
     """
 
     temperature: float = PrimeConfig.soft_temperature
-    modes: tuple[str, ...] = ALL_MODES
+    modes: tuple[str, ...] = MODE_NAMES
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.temperature <= 0:
             raise ValueError(f"soft temperature must be > 0, got {self.temperature}")
-        object.__setattr__(self, "modes", _check_modes(self.modes, (ALL_MODES, PAPER_STAGE2, BINARY)))
+        object.__setattr__(self, "modes", _check_modes(self.modes, (MODE_NAMES, PAPER_STAGE2, BINARY)))
 
     def weights(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
         """Mixture weights (B, H, 3) in mode order (mean, surrogate, exact).
@@ -333,5 +331,5 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
 
 def _config_defaults(fields: list[str], config: PrimeConfig) -> dict[str, Any]:
     """The values of a policy's ``fields`` that the build config decides (it never changes after wrapping)."""
-    defaults = {"modes": BINARY if config.routing == "binary" else ALL_MODES, "temperature": config.soft_temperature}
+    defaults = {"modes": BINARY if config.routing == "binary" else MODE_NAMES, "temperature": config.soft_temperature}
     return {name: value for name, value in defaults.items() if name in fields}

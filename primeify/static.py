@@ -98,12 +98,12 @@ def apply_plan(model: nn.Module, plan: dict[str, tuple[int, ...]]) -> nn.Module:
 def plan_on(forward: Callable[[nn.Module, Tensor], object], model: nn.Module, samples: Iterable[Tensor],
             stability: float = 0.9) -> tuple[dict[str, tuple[int, ...]], dict[str, Any]]:
     """The static plan of ``model``'s routed policy on ``samples`` (image batches, of several lengths for a plan that
-    holds across lengths): `mode_statistics` under `policy_set(model, "routed")` with no ``min_tokens`` gate (the
+    holds across lengths): `mode_statistics` under `temporary_policy(model, "routed")` with no ``min_tokens`` gate (the
     routers' decisions at every length), then `derive_plan`."""
-    from .surgery import min_tokens_set_to, policy_set, prime_layers
+    from .surgery import min_tokens_set_to, prime_layers, temporary_policy
 
     layers = prime_layers(model, required=True)
     # min_tokens 0: a sample shorter than the gate would run every head exact and record nothing of its routing
-    with torch.inference_mode(), policy_set(model, "routed"), min_tokens_set_to(layers.values(), 0):
+    with torch.inference_mode(), temporary_policy(model, "routed"), min_tokens_set_to(layers.values(), 0):
         counts = mode_statistics(layers, lambda images: forward(model, images), samples)
     return derive_plan(counts, stability)

@@ -23,7 +23,7 @@ from .errors import AlreadyWrappedError, MergingError, NotWrappedError
 from .gate import CACHE_NAME, AutoGate
 from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 
-__all__ = ["wrap", "unwrap", "set_policy", "policy_set", "apply_thresholds", "routing_report", "mode_counts",
+__all__ = ["wrap", "unwrap", "set_policy", "temporary_policy", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
            "prime_layers", "share_gate", "min_tokens_set_to", "replace_module", "check_not_merged", "MERGE_STATE"]
 
@@ -167,7 +167,7 @@ def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Mo
 
 
 @contextlib.contextmanager
-def policy_set(model: nn.Module, policy: str, **kwargs: Any) -> Iterator[nn.Module]:
+def temporary_policy(model: nn.Module, policy: str, **kwargs: Any) -> Iterator[nn.Module]:
     """`set_policy` for the duration of a ``with`` block; every layer gets its previous policy back after it
     (like peft's ``disable_adapter``)."""
     layers = prime_layers(model, required=True)

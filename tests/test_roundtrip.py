@@ -110,7 +110,7 @@ def runs(tmp_path_factory):
     def spy(model, path, **kwargs):
         out = real_save(model, path, **kwargs)
         state, tensors = describe(adapter, model, images)
-        with torch.no_grad(), primeify.policy_set(model, "exact"):  # convert must leave the original untouched
+        with torch.no_grad(), primeify.temporary_policy(model, "exact"):  # convert must leave the original untouched
             tensors.update({f"exact.{k}": v for k, v in adapter.forward(model, images).items()})
         memory[Path(path).name] = state, tensors
         return out

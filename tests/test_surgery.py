@@ -183,13 +183,13 @@ def test_inspect_reports_targets_and_added_parameters_without_changing_the_model
 
 
 def test_policy_set_restores_each_layers_previous_policy_even_after_an_error():
-    from primeify.surgery import policy_set
+    from primeify.surgery import temporary_policy
 
     model = primeify.wrap(get_adapter("vggt").tiny_model(), "vggt")
     primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
     before = {p: layer.policy for p, layer in primeify.prime_layers(model).items()}
     with pytest.raises(RuntimeError, match="inside"):
-        with policy_set(model, "exact"):
+        with temporary_policy(model, "exact"):
             assert all(layer.policy.name == "exact" for layer in primeify.prime_layers(model).values())
             raise RuntimeError("inside")
     assert {p: layer.policy for p, layer in primeify.prime_layers(model).items()} == before

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..attention import PrimeAttention
-from ..policy import ALL_MODES, BINARY, PAPER_STAGE2
+from ..policy import BINARY, MODE_NAMES, PAPER_STAGE2
 from ..seeds import derive_seed
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
@@ -225,7 +225,7 @@ class Distiller:
         """The soft mixture: binary routing mixes mean and exact; else the recipe's mix."""
         if next(iter(layers.values())).config.routing == "binary":
             return BINARY
-        return ALL_MODES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
+        return MODE_NAMES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
 
     def projections(self) -> dict[str, nn.Parameter]:
         """The routed path's tuned q/k/v and output projections (`primeify.tuned`), which stage 2 trains, by model name;
