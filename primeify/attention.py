@@ -19,8 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import PrimeConfig, check_thresholds
-from .dropout import derive_seed
-from .errors import NonFiniteInputError
+from .errors import InputError, NonFiniteInputError
 from .gate import AUTO, LADDER, AutoGate
 from .passthrough import PassThrough
 from .policy import (
@@ -37,6 +36,7 @@ from .policy import (
     Thresholds,
 )
 from .router import HeadRouter
+from .seeds import derive_seed
 from .spec import AttentionSpec
 from .surrogate import SurrogateAttention
 from .tuned import TunedProjections
@@ -142,7 +142,7 @@ class PrimeAttention(PassThrough):
             ValueError: ``value`` is negative or another word; nothing has changed.
         """
         if value != AUTO and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
-            raise ValueError(f"min_tokens must be a count >= 0 or 'auto', got {value!r}")
+            raise InputError(f"min_tokens must be a count >= 0 or 'auto', got {value!r}")
         self._min_tokens = value
 
     def gate(self, x: Tensor) -> int:
@@ -165,7 +165,7 @@ class PrimeAttention(PassThrough):
         """
         plan = None if modes is None else StaticPolicy(tuple(modes))
         if plan is not None and len(plan.modes) != self.num_heads:
-            raise ValueError(f"{self.path or 'PrimeAttention'}: a static plan of {len(plan.modes)} heads for "
+            raise InputError(f"{self.path or 'PrimeAttention'}: a static plan of {len(plan.modes)} heads for "
                              f"{self.num_heads} heads")
         self.static_plan = plan
 
@@ -309,7 +309,8 @@ class PrimeAttention(PassThrough):
         """Dropout seeds of (sample, head) pairs from the samples' `dropout_seeds`; None when no dropout draws them."""
         if self.dropout_seeds is None or not self.surrogate.training or self.surrogate.dropout.p == 0:
             return None
-        return [derive_seed(self.dropout_seeds[b], h) for b, h in zip(samples.tolist(), heads.tolist())]
+        return [derive_seed("surrogate-dropout-head", sample=self.dropout_seeds[b], head=h)
+                for b, h in zip(samples.tolist(), heads.tolist())]
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _check_routable(self, mask: Tensor | None) -> None:

@@ -9,6 +9,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from .errors import InputError
+
 __all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CHOICES", "BOUNDS"]
 
 SALIENCY_UNITS = ("absolute", "relative")
@@ -26,7 +28,7 @@ def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "ab
     upper = 1.0 if saliency == "absolute" else math.inf
     if not (0.0 <= tau_low < tau_high <= upper):
         bound = " <= 1 (absolute saliencies are probabilities)" if saliency == "absolute" else ""
-        raise ValueError(
+        raise InputError(
             f"routing thresholds need 0 <= tau_low < tau_high{bound}, got tau_low={tau_low}, "
             f"tau_high={tau_high}; the paper's defaults are tau_low={PrimeConfig.tau_low}, "
             f"tau_high={PrimeConfig.tau_high} (absolute)"
@@ -93,16 +95,16 @@ class PrimeConfig:
     def __post_init__(self) -> None:
         for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}")
+                raise InputError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {getattr(self, name)!r}")
         check_thresholds(self.tau_low, self.tau_high, self.saliency)
         if isinstance(self.min_tokens, str) and self.min_tokens != "auto":
-            raise ValueError(f"min_tokens must be a count >= 0 or 'auto', got {self.min_tokens!r}")
+            raise InputError(f"min_tokens must be a count >= 0 or 'auto', got {self.min_tokens!r}")
         for name, (low, high) in BOUNDS.items():
             value = getattr(self, name)
             if name == "min_tokens" and value == "auto":
                 continue
             if value < low or (high is not None and value > high):
-                raise ValueError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
+                raise InputError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
         if isinstance(self.targets, str):
             object.__setattr__(self, "targets", [self.targets])  # frozen: set once, before anyone sees it
 
@@ -122,7 +124,7 @@ class PrimeConfig:
             for key in unknown:
                 close = difflib.get_close_matches(key, names, n=1)
                 hints.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-            raise ValueError(f"unknown PrimeConfig keys: {', '.join(hints)}; allowed: {', '.join(names)}")
+            raise InputError(f"unknown PrimeConfig keys: {', '.join(hints)}; allowed: {', '.join(names)}")
         return cls(**dict(config))
 
     def to_dict(self) -> dict[str, Any]:

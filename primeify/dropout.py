@@ -1,7 +1,7 @@
 """Dropout drawn per sample: masks that are a function of a seed, not of the batch or of the global RNG.
 
-Distillation draws each (sample, head) pair's surrogate dropout from a seed derived from (run seed,
-stage, micro-batch, dataset index, layer, head). A batch split over processes then drops out exactly
+Distillation draws each (sample, head) pair's surrogate dropout from a seed derived (`primeify.seeds`) from
+(run seed, stage, micro-batch, dataset index, layer, head). A batch split over processes then drops out exactly
 as it does on one process, and a resumed run as an uninterrupted one, whatever the global RNG holds.
 """
 
@@ -9,16 +9,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["derive_seed", "seeded_dropout"]
-
-
-def derive_seed(*parts: int) -> int:
-    """A 63-bit seed from non-negative integers; distinct tuples give unrelated seeds (numpy's SeedSequence)."""
-    return int(np.random.SeedSequence(parts).generate_state(1, np.uint64)[0] >> np.uint64(1))
+__all__ = ["seeded_dropout"]
 
 
 def seeded_dropout(x: Tensor, p: float, seeds: Sequence[int]) -> Tensor:

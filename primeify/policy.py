@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from .config import PrimeConfig, check_thresholds
+from .errors import InputError
 from .seeds import derive_seed
 
 __all__ = [
@@ -83,7 +84,7 @@ PAPER_STAGE2 = ("surrogate", "exact")  # the paper's stage-2 mixture: mean pooli
 def _check_modes(modes: tuple[str, ...], allowed: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
     modes = tuple(modes)
     if modes not in allowed:
-        raise ValueError(f"modes {modes} are not a supported mix; allowed: {', '.join(map(str, allowed))}")
+        raise InputError(f"modes {modes} are not a supported mix; allowed: {', '.join(map(str, allowed))}")
     return modes
 
 
@@ -118,7 +119,7 @@ class _ThresholdPolicy:
         if self.tau_low is not None and self.tau_high is not None:
             return self.tau_low, self.tau_high
         if thresholds is None:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}(tau_low={self.tau_low}, tau_high={self.tau_high}) has no thresholds of its own: "
                 "pass the layer's, thresholds=(tau_low, tau_high), or give the policy both"
             )
@@ -178,7 +179,7 @@ class SoftPolicy(_ThresholdPolicy):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.temperature <= 0:
-            raise ValueError(f"soft temperature must be > 0, got {self.temperature}")
+            raise InputError(f"soft temperature must be > 0, got {self.temperature}")
         object.__setattr__(self, "modes", _check_modes(self.modes, (MODE_NAMES, PAPER_STAGE2, BINARY)))
 
     def weights(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
@@ -235,14 +236,14 @@ class FixedPolicy:
     def __post_init__(self) -> None:
         fractions = tuple(float(f) for f in self.fractions)
         if len(fractions) != 3 or any(f < 0 or not math.isfinite(f) for f in fractions):
-            raise ValueError(f"fractions must be three non-negative numbers (mean, surrogate, exact), got {self.fractions}")
+            raise InputError(f"fractions must be three non-negative numbers (mean, surrogate, exact), got {self.fractions}")
         if abs(sum(fractions) - 1.0) > 1e-6:
-            raise ValueError(f"fractions (mean, surrogate, exact) must sum to 1, got {self.fractions} (sum {sum(fractions):.6g})")
+            raise InputError(f"fractions (mean, surrogate, exact) must sum to 1, got {self.fractions} (sum {sum(fractions):.6g})")
         object.__setattr__(self, "fractions", fractions)
         if self.order not in ("saliency", "random"):
-            raise ValueError(f"order must be 'saliency' or 'random', got {self.order!r}")
+            raise InputError(f"order must be 'saliency' or 'random', got {self.order!r}")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise InputError(f"seed must be >= 0, got {self.seed}")
 
     def assign(self, saliency: Tensor, layer: str = "") -> Tensor:
         """Modes (B, H): the most salient heads of each sample exact, the next surrogate, the rest mean.
@@ -274,7 +275,7 @@ class StaticPolicy:
     def __post_init__(self) -> None:
         modes = tuple(int(m) for m in self.modes)
         if not modes or any(m not in tuple(Mode) for m in modes):
-            raise ValueError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
+            raise InputError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
                              f"got {self.modes}")
         object.__setattr__(self, "modes", modes)
 
@@ -320,7 +321,7 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
             raise TypeError("pass keyword arguments with a policy name, not with a policy object")
         return policy
     if policy not in _POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
+        raise InputError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
     cls = _POLICIES[policy]
     allowed = [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(kwargs) - set(allowed))

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
+from .errors import InputError
 from .policy import MEAN, MODE_NAMES, StaticPolicy  # StaticPolicy lives with the other policies
 
 if TYPE_CHECKING:
@@ -52,7 +53,7 @@ def derive_plan(counts: dict[str, Tensor], stability: float = 0.9) -> tuple[dict
         The plan (layer path -> one mode per head) and a summary: heads per mode and how many were stable.
     """
     if not 0.5 < stability <= 1.0:
-        raise ValueError(f"stability must be in (0.5, 1], got {stability}")
+        raise InputError(f"stability must be in (0.5, 1], got {stability}")
     plan: dict[str, tuple[int, ...]] = {}
     stable = total = 0
     for path, c in counts.items():
@@ -85,11 +86,11 @@ def apply_plan(model: nn.Module, plan: dict[str, tuple[int, ...]]) -> nn.Module:
 
     layers = prime_layers(model, required=True)
     if sorted(plan) != sorted(layers):
-        raise ValueError(f"the plan names {sorted(plan)[:3]}..., the model's layers are {sorted(layers)[:3]}...")
+        raise InputError(f"the plan names {sorted(plan)[:3]}..., the model's layers are {sorted(layers)[:3]}...")
     policies = {p: StaticPolicy(plan[p]) for p in layers}
     bad = [p for p, layer in layers.items() if len(policies[p].modes) != layer.num_heads]
     if bad:
-        raise ValueError(f"the plan's head counts do not fit the layers at {bad[:5]}")
+        raise InputError(f"the plan's head counts do not fit the layers at {bad[:5]}")
     for p, layer in layers.items():
         layer.static_plan = layer.policy = policies[p]
     return model

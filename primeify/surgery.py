@@ -19,7 +19,7 @@ from torch import nn
 
 from .attention import PrimeAttention
 from .config import PrimeConfig
-from .errors import AlreadyWrappedError, MergingError, NotWrappedError
+from .errors import AlreadyWrappedError, InputError, MergingError, NotWrappedError
 from .gate import CACHE_NAME, AutoGate
 from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 
@@ -136,7 +136,7 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     if policy == "static":
         missing = [path for path, layer in layers.items() if layer.static_plan is None]
         if missing or kwargs:
-            raise ValueError(f"policy 'static' takes no options and runs each layer's own plan; layers without one: "
+            raise InputError(f"policy 'static' takes no options and runs each layer's own plan; layers without one: "
                              f"{missing[:3]} (derive one with `primeify calibrate --static` or primeify.static.apply_plan)")
         policies: dict[str, Policy] = {path: cast(StaticPolicy, layer.static_plan) for path, layer in layers.items()}
     else:

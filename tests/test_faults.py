@@ -125,3 +125,10 @@ def test_an_interrupted_overwrite_never_loses_the_earlier_artifact(reference, tm
     finish(out)
     assert_same_artifact(out, reference)
     assert not (out / REPLACED).exists()
+
+
+def test_a_run_whose_loader_workers_read_the_scenes_resumes_from_ctrl_c_to_the_uninterrupted_artifact(reference, tmp_path):
+    out = tmp_path / "run"  # the reference's scenes were rendered on the training thread (workers: auto, none on a CPU)
+    assert_killed(run(out, f"kill-after-checkpoint:{STAGE1[0]}:INT", "data.workers=2"), "INT")
+    finish(out)  # with the saved data.workers=2
+    assert_same_artifact(out, reference)

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..attention import PrimeAttention
+from ..errors import InputError, InputNotFoundError
 from ..policy import BINARY, MODE_NAMES, PAPER_STAGE2
 from ..seeds import derive_seed
 from ..surgery import prime_layers, set_policy
@@ -131,16 +132,16 @@ class Distiller:
         self.accelerator = accelerator or _make_accelerator(distill["mixed_precision"])
         world = self.accelerator.num_processes
         if batch_size % world:
-            raise ValueError(f"batch size {batch_size} is not divisible by the {world} processes")
+            raise InputError(f"batch size {batch_size} is not divisible by the {world} processes")
         self.batch_size, self.local_batch = batch_size, batch_size // world
         self.workers = _resolve_workers(workers, self.accelerator.device)
         self.batches_per_epoch = len(dataset) // batch_size
         if self.batches_per_epoch == 0:
-            raise ValueError(f"{len(dataset)} training samples are fewer than one batch of {batch_size}")
+            raise InputError(f"{len(dataset)} training samples are fewer than one batch of {batch_size}")
         self.log_file = self.out_dir / "log.jsonl"
         self.raw_model = model
         if distill["stage2"]["train_exact_projections"] and not self.projections():
-            raise ValueError("distill.stage2.train_exact_projections needs layers with projections of their own: wrap the "
+            raise InputError("distill.stage2.train_exact_projections needs layers with projections of their own: wrap the "
                              "model with config={'tuned_projections': True, ...}")
         _float32_masters(prime_layers(model))
 
@@ -278,7 +279,7 @@ class Distiller:
             return None, None
         path = latest_checkpoint(self.out_dir) if str(resume) == "latest" else Path(resume)
         if path is None:
-            raise FileNotFoundError(f"--resume latest: no complete checkpoint in {self.out_dir}")
+            raise InputNotFoundError(f"--resume latest: no complete checkpoint in {self.out_dir}")
         loaded = load_checkpoint(path, self.accelerator.process_index)
         point = ResumePoint(**loaded["trainer_state"])
         self._load_weights(loaded["weights"])
@@ -291,7 +292,7 @@ class Distiller:
         params = dict(self.raw_model.named_parameters())
         unknown = sorted(set(weights) - set(params))
         if unknown:
-            raise ValueError(f"checkpoint weights {unknown[:4]} are not parameters of this model: another run's output folder?")
+            raise InputError(f"checkpoint weights {unknown[:4]} are not parameters of this model: another run's output folder?")
         with torch.no_grad():
             for name, value in weights.items():
                 params[name].copy_(value)
@@ -458,7 +459,7 @@ def _resolve_workers(workers: int | str, device: torch.device) -> int:
     if isinstance(workers, int) and not isinstance(workers, bool) and workers >= 0:
         return workers
     if workers != "auto":
-        raise ValueError(f"workers must be a count >= 0 or 'auto', got {workers!r}")
+        raise InputError(f"workers must be a count >= 0 or 'auto', got {workers!r}")
     if device.type == "cpu":
         return 0
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -108,6 +108,7 @@ def trained_generators(cfg: dict) -> set[int]:
 
 def test_held_out_scenes_are_not_training_scenes():
     # the evaluation's scenes are none of those any training step of the shipped weights drew, in any run of the chain
+    runs: dict[str, set[int]] = {}  # the vggt chain holds the pi3 teacher's runs
     for backbone in BACKBONES:
         card = read_card(shipped_teacher_dir(backbone))
         data, count = card["config"]["data"], card["config"]["data"]["held_out_scenes"]
@@ -115,7 +116,10 @@ def test_held_out_scenes_are_not_training_scenes():
         held_out = drawn_generators(lambda: [scenes[i] for i in range(count)], count)
         assert len(held_out) == count  # distinct scenes
         for cfg in training_configs(card):
-            assert not held_out & trained_generators(cfg), (backbone, cfg["name"])
+            key = json.dumps(cfg, sort_keys=True)
+            if key not in runs:
+                runs[key] = trained_generators(cfg)
+            assert not held_out & runs[key], (backbone, cfg["name"])
 
 
 def test_pretrained_and_eval_without_an_artifact_use_the_shipped_teacher(capsys):
