@@ -19,12 +19,12 @@ import torch
 from torch import Tensor, nn
 
 from .errors import InputError
-from .policy import MEAN, MODE_NAMES, StaticPolicy  # StaticPolicy lives with the other policies
+from .policy import EXACT, MEAN, MODE_NAMES, StaticPolicy  # StaticPolicy lives with the other policies
 
 if TYPE_CHECKING:
     from .attention import PrimeAttention
 
-__all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "format_plan", "apply_plan", "plan_on"]
+__all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "plan_by_damage", "format_plan", "apply_plan", "plan_on"]
 
 
 def mode_statistics(layers: dict[str, PrimeAttention], run: Callable[[Any], object], inputs: Iterable[Any]) -> dict[str, Tensor]:
@@ -69,14 +69,49 @@ def derive_plan(counts: dict[str, Tensor], stability: float = 0.9) -> tuple[dict
     return plan, {"stability": stability, "heads": heads, "stable_heads": stable, "total_heads": total}
 
 
+def plan_by_damage(report: dict[str, Any], exact_share: float, metric: str = "output") -> tuple[dict[str, tuple[int, ...]],
+                                                                                               dict[str, Any]]:
+    """A static plan from measured head damage (`primeify.analyze.damage.head_damage`): the budget of exact heads
+    goes where making a head cheap does the most damage, and every other head takes its least damaging cheap mode.
+
+    The cheap modes' cost is linear in the tokens, the exact mode's quadratic, so only exact heads spend the
+    budget, and the knapsack over heads and modes (each head one mode, at most ``exact_share`` of all heads exact,
+    least total damage) is solved exactly by taking the heads whose best cheap mode still does the most damage.
+
+    Args:
+        report: ``head_damage``'s report.
+        exact_share: the share of all heads that may run exact, as a fraction in [0, 1] (rounded to whole heads).
+        metric: which measured damage to minimise (`DAMAGE_METRICS`: "output", "abs_rel", "auc_drop", "cd").
+
+    Returns:
+        The plan (layer path -> one mode per head) and its summary: heads per mode, the budget, the metric.
+    """
+    if not 0.0 <= exact_share <= 1.0:
+        raise InputError(f"exact_share must be in [0, 1], got {exact_share}")
+    heads = report["heads"]
+    best = []  # (damage of the head's least damaging cheap mode, that mode)
+    for h in heads:
+        mode, values = min(h["damage"].items(), key=lambda item: (item[1][metric], MODE_NAMES.index(item[0])))
+        best.append((values[metric], MODE_NAMES.index(mode)))
+    budget = round(exact_share * len(heads))
+    exact = set(sorted(range(len(heads)), key=lambda i: -best[i][0])[:budget])
+    modes: dict[str, list[int]] = {}
+    for i, h in enumerate(heads):
+        modes.setdefault(h["layer"], []).append(int(EXACT) if i in exact else best[i][1])
+    plan = {path: tuple(m) for path, m in modes.items()}
+    counts = {name: sum(m == i for m in sum(plan.values(), ())) for i, name in enumerate(MODE_NAMES)}
+    return plan, {"by": "damage", "metric": metric, "exact_share": exact_share, "heads": counts, "total_heads": len(heads)}
+
+
 def format_plan(summary: dict[str, Any]) -> str:
-    """One line: heads per mode, and how many were stable."""
+    """One line: heads per mode, and how the plan was made (stable heads, or measured damage)."""
     heads, total = summary["heads"], max(1, summary["total_heads"])
     mix = " / ".join(f"{heads[m]} {m}" for m in MODE_NAMES)
-    return (f"static plan: {mix} heads ({100 * heads['exact'] / total:.1f} % exact); {summary['stable_heads']} of "
-            f"{summary['total_heads']} heads took one mode in at least {summary['stability']:.0%} of the passes, "
-            f"the others their costliest frequent mode")
-
+    line = f"static plan: {mix} heads ({100 * heads['exact'] / total:.1f} % exact)"
+    if summary.get("by") == "damage":
+        return f"{line}; exact where making a head cheap does the most measured damage ({summary['metric']})"
+    return (f"{line}; {summary['stable_heads']} of {summary['total_heads']} heads took one mode in at least "
+            f"{summary['stability']:.0%} of the passes, the others their costliest frequent mode")
 
 
 def apply_plan(model: nn.Module, plan: dict[str, tuple[int, ...]]) -> nn.Module:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from typing import TYPE_CHECKING, Any, cast
 
@@ -15,8 +14,8 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..data import SizedDataset
 
-__all__ = ["UsageError", "floats", "fractions_arg", "ints", "positive_int", "merge_arguments", "min_tokens_arg",
-           "adapter_for", "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
+__all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "min_tokens_arg", "adapter_for",
+           "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
 
 
 class UsageError(InputError):
@@ -30,15 +29,6 @@ def floats(text: str, count: int | None = None) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
     if count is not None and len(values) != count:
         raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
-    return values
-
-
-def fractions_arg(text: str) -> tuple[float, ...]:
-    """``mean,surrogate,exact``: three shares the fixed policy takes (checked here, so that it fails before any work)."""
-    values = floats(text, 3)
-    if any(v < 0 or not math.isfinite(v) for v in values) or abs(sum(values) - 1.0) > 1e-6:
-        raise argparse.ArgumentTypeError(f"expected three non-negative numbers mean,surrogate,exact that sum to 1, "
-                                         f"got {text!r}")
     return values
 
 

@@ -36,13 +36,13 @@ from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fide
 if TYPE_CHECKING:
     from ..adapters import Adapter
 
-__all__ = ["ROWS", "fidelity_table", "format_fidelity_table"]
+__all__ = ["ROWS", "fidelity_table", "format_fidelity_table", "geometry_against", "first_sample"]
 
 ROWS = ("teacher", "prime", "random", "router+mean", "static", "merge", "prime+merge")  # in this order, where present
 
 
-def _scores(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
-            stride: int) -> dict[str, float]:
+def geometry_against(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
+                     stride: int) -> dict[str, float]:
     """AbsRel (sequence-aligned), AUC@30 and CD of one sample's predictions (S, ...) against a truth."""
     out = {"abs_rel": float(depth_metrics(pred["depth"].float(), depth, valid, align="sequence")["abs_rel"])}
     if extrinsics.shape[0] > 1:
@@ -99,17 +99,17 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
             runs = _passes(adapter, model, images, static, merge, merge_every, index)
-            geometry = {name: _first(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
+            geometry = {name: first_sample(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
             for name, run in runs.items():
                 geo = geometry[name]
                 mixes[name] = {m: mixes[name][m] + n for m, n in heads_per_mode(run.modes).items()}
                 if "depth" in sample:
-                    rows[name]["gt"].append(_scores(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
+                    rows[name]["gt"].append(geometry_against(geo, sample["depth"], sample["extrinsics"], sample["world_points"],
                                                     sample["valid"], point_stride))
                 if name != "teacher":
-                    rows[name]["teacher"].append(_scores(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
+                    rows[name]["teacher"].append(geometry_against(geo, teacher_geo["depth"], teacher_geo["extrinsics"],
                                                          teacher_geo["points"], t_valid, point_stride))
                     per_layer = {p: float(token_fidelity(run.layers[p], teacher_layers[p])["cosine"]) for p in layers}
                     rows[name]["per_layer"].append(per_layer)
@@ -125,7 +125,8 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
             **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
 
 
-def _first(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
+def first_sample(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The first sample of a batch of geometry, float32 on the CPU."""
     return {k: v[0].float().cpu() for k, v in outputs.items()}
 
 
