@@ -26,6 +26,7 @@ from .attention import head_statistics
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
+    from ..attention import PrimeAttention
 
 __all__ = ["head_damage", "spearman", "format_head_damage", "DAMAGE_METRICS", "CRITERIA"]
 
@@ -98,7 +99,7 @@ def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], m
                         damage.setdefault((path, head, mode), []).append({
                             "output": sum(errors.values()) / len(errors), "abs_rel": scores["abs_rel"],
                             "auc_drop": 1.0 - scores.get("auc@30", 1.0), "cd": scores["cd"]})
-    heads = [{"layer": path, "head": head,
+    heads: list[dict[str, Any]] = [{"layer": path, "head": head,
               "damage": {mode: {k: sum(r[k] for r in damage[(path, head, mode)]) / len(samples) for k in DAMAGE_METRICS}
                          for mode in modes},
               "criteria": criteria[(path, head)]}
@@ -111,7 +112,8 @@ def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], m
             "views": int(samples[0].shape[0]) if samples else 0, "rows": rows, "stride": stride}
 
 
-def _one_layer_static(adapter: Adapter, model: nn.Module, layer: nn.Module, batch: Tensor, plan: StaticPolicy) -> dict:
+def _one_layer_static(adapter: Adapter, model: nn.Module, layer: PrimeAttention, batch: Tensor,
+                      plan: StaticPolicy) -> dict[str, Tensor]:
     """The model's outputs with every layer exact but ``layer``, which runs ``plan``."""
     with temporary_policy(model, "exact"):
         layer.policy = plan

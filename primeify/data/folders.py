@@ -335,7 +335,10 @@ class ImageSequences(Dataset):
             depth = []
             for (path, _), image in zip(frames, images):
                 file = scene.depth_dir / f"{path.stem}.npy"
-                d = np.load(file, allow_pickle=False).astype(np.float32)
+                try:
+                    d = np.load(file, allow_pickle=False).astype(np.float32)
+                except (OSError, ValueError) as exc:  # missing, truncated, pickled or not an array at all
+                    raise InputError(f"{file}: not a readable depth map ({exc}); write it with numpy.save") from exc
                 if d.shape != tuple(image.shape[-2:]):
                     raise InputError(f"{file} is {d.shape}, but its image {path.name} is {tuple(image.shape[-2:])}")
                 depth.append(torch.from_numpy(d))
