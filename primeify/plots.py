@@ -6,7 +6,7 @@ from typing import Any
 
 from .errors import MissingPackageError
 
-__all__ = ["pyplot", "plot_routing", "plot_latency", "plot_layer_scaling"]
+__all__ = ["pyplot", "plot_routing", "plot_latency", "plot_layer_scaling", "plot_head_damage"]
 
 
 def pyplot() -> Any:
@@ -84,3 +84,22 @@ def plot_layer_scaling(results: list, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     print(f"plot written to {path}")
+
+
+def plot_head_damage(report: dict, path: str) -> None:
+    """A layer x head map of the measured damage (output error) of the first measured cheap mode."""
+    plt = pyplot()
+    mode = report["measured_mode"]
+    layers = list(dict.fromkeys(h["layer"] for h in report["heads"]))
+    heads = max(h["head"] for h in report["heads"]) + 1
+    grid = [[0.0] * heads for _ in layers]
+    for h in report["heads"]:
+        grid[layers.index(h["layer"])][h["head"]] = h["damage"][mode]["output"]
+    fig, ax = plt.subplots(figsize=(max(4, heads * 0.6), max(3, len(layers) * 0.45)))
+    image = ax.imshow(grid, cmap="viridis", aspect="auto")
+    fig.colorbar(image, ax=ax, label=f"relative output error, one head on {mode}")
+    ax.set(xlabel="head", ylabel="global-attention layer", xticks=range(heads), yticks=range(len(layers)),
+           title="measured head damage")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -18,12 +18,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from . import bench, calibrate, convert, evaluate, inspection, recipes, teacher
+from . import analyze, bench, calibrate, convert, evaluate, inspection, recipes, teacher
 from .common import UsageError
 
 __all__ = ["main", "UsageError"]
 
-COMMANDS = (convert, inspection, evaluate, calibrate, teacher, recipes, bench)  # in --help order
+COMMANDS = (convert, inspection, evaluate, analyze, calibrate, teacher, recipes, bench)  # in --help order
 
 
 class _Parser(argparse.ArgumentParser):

@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from ..errors import InputError
-from .common import UsageError, adapter_for, ints, model_arguments, samples_for_args, teacher_for
+from .common import UsageError, adapter_for, cheap_modes, ints, model_arguments, samples_for_args, teacher_for
 
 __all__ = ["add_parser", "run"]
 
@@ -19,14 +19,21 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
 
     from ..compare import output_errors, run_under
     from ..export import write_static_plan
-    from ..static import apply_plan, format_plan, plan_on
+    from ..static import apply_plan, format_plan, plan_by_damage, plan_on
 
     by_views = {}
     for views in args.static_views:  # the plan must hold across lengths: samples of each
         at = copy.copy(args)
         at.views = views
         by_views[views] = [s["images"][None].to(args.device) for s in samples_for_args(at, adapter, teacher)]
-    plan, summary = plan_on(adapter.forward, model, [x for xs in by_views.values() for x in xs], args.stability)
+    if args.by == "damage":  # the damage of each head made cheap, measured at the longest view count
+        from ..analyze.damage import head_damage
+
+        share = args.exact_share if args.exact_share is not None else _held_out_exact_share(args.artifact)
+        report = head_damage(adapter, model, [x[0] for x in by_views[max(by_views)]], args.damage_modes)
+        plan, summary = plan_by_damage(report, share, args.metric)
+    else:
+        plan, summary = plan_on(adapter.forward, model, [x for xs in by_views.values() for x in xs], args.stability)
     apply_plan(model, plan)
     errors: dict[str, dict[str, float]] = {}
     for views, xs in by_views.items():  # what freezing costs against dynamic routing, output by output
@@ -49,6 +56,14 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
         print(f"static plan written to {args.artifact} (its default policy now; `primeify eval --policy routed` "
               "compares the dynamic one)")
     return 0
+
+
+def _held_out_exact_share(artifact: str) -> float:
+    """The share of heads the artifact routed to exact attention on its held-out samples (the paper's 8 % if not
+    recorded): a plan by damage at that budget costs what routing did."""
+    from ..export import read_artifact
+
+    return read_artifact(artifact).mix[2]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -120,5 +135,14 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     calibrate.add_argument("--stability", type=float, default=0.9,
                            help="a head is frozen to its mode if it took it in this share of the passes, else to its "
                            "costliest frequent mode")
+    calibrate.add_argument("--by", choices=("routing", "damage"), default="routing",
+                           help="with --static: freeze the routed policy's modes (routing), or spend an exact-head budget "
+                           "where making a head cheap does the most measured damage (damage, `primeify analyze`)")
+    calibrate.add_argument("--exact-share", type=float, help="--by damage: share of all heads left exact (default: "
+                           "the artifact's held-out exact share, so the plan costs what routing did)")
+    calibrate.add_argument("--metric", choices=("output", "abs_rel", "auc_drop", "cd"), default="output",
+                           help="--by damage: the measured damage to minimise")
+    calibrate.add_argument("--damage-modes", type=cheap_modes, default=("mean", "surrogate"),
+                           help="--by damage: the cheap modes measured, comma-separated")
     calibrate.add_argument("--json", action="store_true")
     calibrate.set_defaults(func=run)

@@ -14,7 +14,7 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..data import SizedDataset
 
-__all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "min_tokens_arg", "adapter_for",
+__all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "cheap_modes", "min_tokens_arg", "adapter_for",
            "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
 
 
@@ -60,6 +60,14 @@ def merge_arguments(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument("--merge-every", type=positive_int, default=1, metavar="K",
                         help="with --merge: K consecutive global layers share one merge plan (LiteVGGT's cached merging; "
                         "matching costs about an eighth of dense attention per layer); default 1, every layer matches")
+
+
+def cheap_modes(text: str) -> tuple[str, ...]:
+    """Comma-separated cheap modes (``mean``, ``surrogate``), in the order given."""
+    modes = tuple(text.split(","))
+    if any(m not in ("mean", "surrogate") for m in modes):
+        raise argparse.ArgumentTypeError(f"expected cheap modes among mean,surrogate, got {text!r}")
+    return modes
 
 
 def min_tokens_arg(text: str) -> str:

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from ..compare import add_counts, heads_per_mode, output_errors, run_under
+from ..cost import routing_cost
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
@@ -58,9 +59,11 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
     layer_rows: dict[str, list[dict[str, float]]] = {path: [] for path in prime_layers(model)}
     output_rows, fidelity_rows, teacher_gt, prime_gt = [], [], [], []
     mix: dict[str, dict[str, int]] = {}
+    tokens = 0
     for n, sample in enumerate(samples):
         images = sample["images"].unsqueeze(0).to(device)  # (1, S, 3, H, W)
         H, W = images.shape[-2:]
+        tokens = images.shape[1] * adapter.tokens_per_frame(H, W)
         teacher = run_under(adapter.forward, model, images, "exact")
         prime = run_under(adapter.forward, model, images, policy)
         add_counts(mix, prime.modes)
@@ -80,9 +83,13 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
             progress(n + 1)
     heads = heads_per_mode(mix)
     total = max(1, sum(heads.values()))
+    shares = {k: v / total for k, v in heads.items()}
+    layer = next(iter(prime_layers(model).values()))
+    cost = routing_cost(shares, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
+                        surrogate_hidden=layer.config.surrogate_hidden, decision="router" if policy == "routed" else "none")
     return {
         "samples": len(output_rows),
-        "routing": {"policy": policy, "mix": {k: v / total for k, v in heads.items()}, "layers": mix},
+        "routing": {"policy": policy, "mix": shares, "layers": mix, "cost": cost, "tokens": tokens},
         "layer_fidelity": {path: _mean(rows) for path, rows in layer_rows.items()},
         "output_relative_error": _mean(output_rows),
         "fidelity": _mean(fidelity_rows),
@@ -95,7 +102,9 @@ def format_evaluation(report: dict[str, Any]) -> str:
     lines.append(f"{report['samples']} samples")
     mix = report["routing"]["mix"]
     lines.append(f"routing mix ({report['routing'].get('policy', 'routed')}): "
-                 + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items()))
+                 + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items())
+                 + f"; cost {report['routing']['cost']:.3f} of exact attention's FLOPs at {report['routing']['tokens']} "
+                 "tokens, routing included")
     lines += ["", f"{'layer':<44} {'mean':>5} {'surr':>5} {'exact':>5} {'cosine':>8} {'rel err':>8}"]
     for path, counts in report["routing"]["layers"].items():
         fid = report["layer_fidelity"][path]

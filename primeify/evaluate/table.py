@@ -12,7 +12,8 @@ Rows per view count, on the same samples:
 - with ``merge`` (a ratio): ``merge``, token merging (`primeify.merging`) around the original attention,
   and ``prime+merge``, merging before Prime's routing.
 
-Columns: the routing mix; against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
+Columns: the routing mix and its ``cost``, the attention FLOPs of the global layers as a fraction of exact
+attention's, routing overhead included (`primeify.cost`); against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
 Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
 predictions as truth, and the cosine similarity of the wrapped layers' outputs (per layer in
 ``layer_cosines``, their mean in ``layer_cosine``). Point clouds
@@ -28,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from ..compare import Pass, heads_per_mode, run_under
+from ..cost import routing_cost
 from ..merging import merge_tokens, unmerge_tokens
 from ..policy import BINARY, MODE_NAMES
 from ..surgery import prime_layers
@@ -35,6 +37,7 @@ from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fide
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
+    from ..attention import PrimeAttention
 
 __all__ = ["ROWS", "fidelity_table", "format_fidelity_table", "geometry_against", "first_sample"]
 
@@ -95,9 +98,12 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
         rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
                                             for name in names}
         mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in names}
+        layer = next(iter(layers.values()))
+        tokens = 0
         for index, sample in enumerate(samples):
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
+            tokens = images.shape[1] * adapter.tokens_per_frame(H, W)
             runs = _passes(adapter, model, images, static, merge, merge_every, index)
             geometry = {name: first_sample(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
@@ -114,7 +120,9 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
                     per_layer = {p: float(token_fidelity(run.layers[p], teacher_layers[p])["cosine"]) for p in layers}
                     rows[name]["per_layer"].append(per_layer)
                     rows[name]["cosine"].append(sum(per_layer.values()) / len(per_layer))
-        table[str(count)] = {name: {"mix": _shares(mixes[name]), "vs_ground_truth": _mean(rows[name]["gt"]),
+        table[str(count)] = {name: {"mix": _shares(mixes[name]),
+                                    "cost": _cost(name, _shares(mixes[name]), tokens, layer),
+                                    "vs_ground_truth": _mean(rows[name]["gt"]),
                                     "vs_teacher": _mean(rows[name]["teacher"]),
                                     "layer_cosine": sum(rows[name]["cosine"]) / len(rows[name]["cosine"])
                                     if rows[name]["cosine"] else 1.0,
@@ -123,6 +131,16 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
         table[str(count)]["samples"] = len(samples)
     return {"views": table, "point_stride": point_stride, "rows": names,
             **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
+
+
+def _cost(row: str, mix: dict[str, float], tokens: int, layer: PrimeAttention) -> float:
+    """The row's attention FLOPs over exact attention's (`primeify.cost`): the router decides for ``prime`` and
+    ``router+mean``; the teacher is exact attention itself."""
+    if row == "teacher":
+        return 1.0
+    decision = "router" if row in ("prime", "router+mean", "prime+merge") else "none"
+    return routing_cost(mix, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
+                        surrogate_hidden=layer.config.surrogate_hidden, decision=decision)
 
 
 def first_sample(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -137,9 +155,9 @@ def _shares(mix: dict[str, int]) -> dict[str, float]:
 
 def format_fidelity_table(table: dict[str, Any]) -> str:
     """One line per view count and row: mix, against ground truth, against the teacher."""
-    head = (f"{'views':>5} {'row':<12} {'mean':>5} {'surr':>5} {'exact':>5} | {'AbsRel':>7} {'AUC@30':>7} {'CD':>7} | "
-            f"{'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
-    lines = [f"{'':>40}| {'against ground truth':^23} | {'against the teacher':^31}", head]
+    head = (f"{'views':>5} {'row':<12} {'mean':>5} {'surr':>5} {'exact':>5} {'cost':>5} | {'AbsRel':>7} {'AUC@30':>7} "
+            f"{'CD':>7} | {'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
+    lines = [f"{'':>46}| {'against ground truth':^23} | {'against the teacher':^31}", head]
     for count, rows in table["views"].items():
         for name in table.get("rows", ROWS[:4]):
             r = rows[name]
@@ -149,8 +167,9 @@ def format_fidelity_table(table: dict[str, Any]) -> str:
                 return f"{d[key]:>7.4f}" if key in d else f"{'-':>7}"
 
             lines.append(f"{count:>5} {name:<12} {100 * m['mean']:>4.0f}% {100 * m['surrogate']:>4.0f}% "
-                         f"{100 * m['exact']:>4.1f}% | {cell(gt, 'abs_rel')} {cell(gt, 'auc@30')} {cell(gt, 'cd')} | "
-                         f"{cell(te, 'abs_rel')} {cell(te, 'auc@30')} {cell(te, 'cd')} {r['layer_cosine']:>7.4f}")
+                         f"{100 * m['exact']:>4.1f}% {r['cost']:>5.3f} | {cell(gt, 'abs_rel')} {cell(gt, 'auc@30')} "
+                         f"{cell(gt, 'cd')} | {cell(te, 'abs_rel')} {cell(te, 'auc@30')} {cell(te, 'cd')} "
+                         f"{r['layer_cosine']:>7.4f}")
     if "merge" in table:
         every = table["merge"]["plan_every"]
         lines.append(f"merge: token merging at ratio {table['merge']['ratio']} (one plan per {every} "

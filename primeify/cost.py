@@ -1,0 +1,49 @@
+"""Routing cost: a global layer's attention FLOPs under a mode mix, as a fraction of exact attention's.
+
+Counted per head of N tokens and size d (multiply-adds count two):
+
+- exact: ``4 N^2 d`` (q k^T and the weights times V);
+- mean pooling: ``N d``;
+- surrogate: its context ``r V`` (``2 N d``) and its per-token MLPs over ``[v_i, C]`` (``8 N d h``, hidden h),
+  plus the router that gives it ``r``;
+- the router, wherever a decision or a surrogate needs it: gated pooling (``4 N d h_r``, hidden h_r), its logits
+  and pooling (``2 N h_r + 2 N d``) and the one-query attention (``2 N d`` and the softmax).
+
+Routing overhead is included: a ``routed`` policy runs the router on every head to decide, a static plan or a
+random draw only on its surrogate heads. The q/k/v and output projections are the same in every mode and left out.
+"""
+
+from __future__ import annotations
+
+__all__ = ["routing_cost", "DECISIONS"]
+
+DECISIONS = ("router", "none")  # what decides the modes: the router on every head, or nothing at run time
+
+
+def _router(tokens: int, d: int, hidden: int) -> float:
+    return 4 * tokens * d * hidden + 2 * tokens * hidden + 4 * tokens * d
+
+
+def routing_cost(mix: dict[str, float], tokens: int, head_dim: int, *, router_hidden: int = 64,
+                 surrogate_hidden: int = 64, decision: str = "router") -> float:
+    """Attention FLOPs of a mix (shares of heads per mode, summing to 1) over exact attention's, overhead included.
+
+    Args:
+        mix: ``{"mean": share, "surrogate": share, "exact": share}``.
+        tokens: N, the layer's sequence length.
+        head_dim: d.
+        router_hidden: the router's gated-pooling hidden size.
+        surrogate_hidden: the surrogate MLPs' hidden size.
+        decision: ``"router"`` (the routed policy: every head's router runs) or ``"none"`` (a static plan or a
+            fixed draw: the router only for surrogate heads).
+    """
+    if decision not in DECISIONS:
+        raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
+    n, d = float(tokens), float(head_dim)
+    exact = 4 * n * n * d
+    router = _router(tokens, head_dim, router_hidden)
+    surrogate = 2 * n * d + 8 * n * d * surrogate_hidden + (router if decision == "none" else 0.0)
+    per_head = mix.get("exact", 0.0) * exact + mix.get("surrogate", 0.0) * surrogate + mix.get("mean", 0.0) * n * d
+    if decision == "router":
+        per_head += router
+    return per_head / exact
