@@ -30,11 +30,13 @@ from .policy import (
     FixedPolicy,
     LayerPolicy,
     Policy,
+    ProbePolicy,
     RoutedPolicy,
     SoftPolicy,
     StaticPolicy,
     Thresholds,
 )
+from .probe import exact_rows, projected_error
 from .router import HeadRouter
 from .seeds import derive_seed
 from .spec import AttentionSpec
@@ -86,6 +88,7 @@ class PrimeAttention(PassThrough):
         self.static_plan: StaticPolicy | None = None  # this layer's static plan, if it has one (`set_static_plan`)
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
         self.last_saliency: Tensor | None = None  # (B, H) saliencies of the last routed forward
+        self.last_probe_errors: Tensor | None = None  # (B, H, 2) estimates of the last forward under ProbePolicy
         # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
         # function of the sample, not of the batch or the global RNG. None: ordinary dropout.
         self.dropout_seeds: list[int] | None = None
@@ -172,7 +175,9 @@ class PrimeAttention(PassThrough):
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        short = isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy)) and N < self.gate(x)
+        gated = isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy)) or (
+            isinstance(self.policy, ProbePolicy) and self.policy.budget is not None)
+        short = gated and N < self.gate(x)
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
             if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
@@ -205,6 +210,13 @@ class PrimeAttention(PassThrough):
             if isinstance(self.policy, SoftPolicy):
                 y = self._soft(q, k, v, r, self.policy.weights(s, self.thresholds))
                 modes = self.policy.assign(s, self.thresholds)
+            elif isinstance(self.policy, ProbePolicy):  # the measured criterion: estimated errors decide
+                self.last_probe_errors = self._probe(q, k, v, r, self.policy.rows)
+                modes = self.policy.assign(self.last_probe_errors)
+                if self.policy.budget is None:  # observing: the original output, the estimates recorded
+                    self._record(torch.full_like(modes, EXACT), s)
+                    return self.base(*args, **kwargs)
+                y = self._routed(q, k, v, r, modes)
             else:
                 modes = (self.policy.assign(s, self.thresholds) if isinstance(self.policy, RoutedPolicy)
                          else self.policy.assign(s, layer=self.path))
@@ -221,6 +233,20 @@ class PrimeAttention(PassThrough):
     def _saliency(self, s: Tensor, tokens: int) -> Tensor:
         """Saliencies (B, H) in the units the thresholds use: the router's own, or times N (relative)."""
         return s * tokens if self.config.saliency == "relative" else s
+
+    def _probe(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, rows: int) -> Tensor:
+        """Estimated errors (B, H, 2) of mean pooling and of the surrogate at ``rows`` exact probe rows per head,
+        through each head's columns of the output projection (`primeify.probe`)."""
+        B, H, N, d = v.shape
+        index, _, exact = exact_rows(q, k, v, self.spec.scale(self.base), rows)  # (R,), _, (B, H, R, d)
+        heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
+        qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
+        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk, at=index)  # (B * H, R, d)
+        proj = cast(nn.Linear, (self.tuned if self.tuned is not None else self.base).proj)
+        weight = proj.weight  # (C, H * d)
+        mean = v.float().mean(dim=2, keepdim=True).expand_as(exact)  # (B, H, R, d)
+        return torch.stack([projected_error(exact, mean, weight),
+                            projected_error(exact, surrogate.view(B, H, -1, d), weight)], dim=-1)
 
     # -- modes -------------------------------------------------------------------------------------
     def _attention(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:

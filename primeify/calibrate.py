@@ -31,8 +31,8 @@ from .surgery import apply_thresholds, min_tokens_set_to, prime_layers, temporar
 if TYPE_CHECKING:
     from .adapters import Adapter
 
-__all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "thresholds_for", "calibrate_thresholds",
-           "explore", "choose", "format_tradeoff"]
+__all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "calibrate_probe_budget", "thresholds_for",
+           "calibrate_thresholds", "explore", "choose", "format_tradeoff"]
 
 TARGETS = ("exact", "auc_drop", "abs_rel")
 CANDIDATES = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.20, 0.30, 0.50, 1.0)
@@ -69,6 +69,26 @@ def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Te
             forward(model, images.to(device))
             found += [cast(Tensor, layer.last_saliency).flatten().float().cpu() for layer in layers]  # observed
     return torch.cat(found).sort().values
+
+
+@torch.no_grad()
+def calibrate_probe_budget(model: nn.Module, forward: Callable, batches: Iterable[Tensor], exact_fraction: float,
+                           rows: int = 64) -> float:
+    """The `ProbePolicy` budget that sends ``exact_fraction`` of the (sample, layer, head) pairs of ``batches`` to
+    exact attention: a head goes exact when even its better cheap mode's estimated error exceeds the budget, so
+    the budget is that quantile of the better cheap mode's error, on the teacher's own hidden states (every layer
+    exact, the probes observing), like the thresholds of `collect_saliencies`."""
+    if not 0.0 <= exact_fraction <= 1.0:
+        raise InputError(f"exact_fraction must be in [0, 1], got {exact_fraction}")
+    layers = list(prime_layers(model, required=True).values())
+    device = next(model.parameters()).device
+    best = []
+    with temporary_policy(model, "probe", rows=rows), min_tokens_set_to(layers, 0):
+        for images in batches:
+            forward(model, images.to(device))
+            best += [cast(Tensor, layer.last_probe_errors).amin(dim=-1).flatten().float().cpu() for layer in layers]
+    errors = torch.cat(best)
+    return float(torch.quantile(errors, 1.0 - exact_fraction)) if exact_fraction > 0 else float(errors.max()) + 1.0
 
 
 def thresholds_for(s: Tensor, exact_fraction: float, mean_fraction: float, saliency: str) -> tuple[float, float]:

@@ -7,6 +7,8 @@
 - ``soft``: training-time mixture of all three modes (see `SoftPolicy.weights`).
 - ``fixed``: each sample's heads ranked by saliency and split in given proportions, for
   benchmarks and calibration while routers are untrained.
+- ``probe``: the measured criterion: each head to the cheapest mode whose error, estimated from a few exact
+  attention rows, is under a budget (`ProbePolicy`).
 - ``static``: one mode per head, the same for every input (`primeify.static` derives plans): no
   routing decision at inference, the router run only for the surrogate heads.
 
@@ -46,6 +48,7 @@ __all__ = [
     "RoutedPolicy",
     "SoftPolicy",
     "FixedPolicy",
+    "ProbePolicy",
     "LayerPolicy",
     "StaticPolicy",
     "Mode",
@@ -266,6 +269,37 @@ class FixedPolicy:
 
 
 @dataclass(frozen=True)
+class ProbePolicy:
+    """The measured criterion: each (sample, head) to the cheapest mode whose error, estimated at ``rows`` exact probe
+    rows (`primeify.probe`), is at most ``budget``: mean pooling, else the surrogate, else exact attention.
+
+    The estimate is the rows' squared error through the head's slice of the output projection over their own
+    projected energy, so a budget of 0.05 lets a mode change what the head adds to the layer by about 5 % (in
+    energy) on the rows probed. ``budget=None`` observes: every head exact, each layer's estimates recorded
+    (``last_probe_errors``) on the teacher's own hidden states, for calibrating a budget
+    (`primeify.calibrate.calibrate_probe_budget`).
+    """
+
+    budget: float | None = None
+    rows: int = 64
+    name: ClassVar[str] = "probe"
+
+    def __post_init__(self) -> None:
+        if self.budget is not None and not self.budget >= 0:  # NaN fails too
+            raise InputError(f"the probe budget must be a number >= 0, got {self.budget}")
+        if self.rows < 1:
+            raise InputError(f"probe rows must be >= 1, got {self.rows}")
+
+    def assign(self, errors: Tensor) -> Tensor:
+        """Modes (B, H) from estimated errors (B, H, 2) of (mean pooling, the surrogate)."""
+        budget = math.inf if self.budget is None else self.budget
+        modes = torch.full(errors.shape[:-1], int(EXACT), dtype=torch.long, device=errors.device)
+        modes[errors[..., 1] <= budget] = SURROGATE
+        modes[errors[..., 0] <= budget] = MEAN
+        return modes
+
+
+@dataclass(frozen=True)
 class StaticPolicy:
     """One mode per head, the same for every input (`Mode` values, head order)."""
 
@@ -302,8 +336,8 @@ class LayerPolicy:
         raise NotImplementedError
 
 
-Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, StaticPolicy, LayerPolicy]
-_POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy)}
+Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy, StaticPolicy, LayerPolicy]
+_POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy)}
 POLICY_NAMES = tuple(_POLICIES)
 
 

@@ -21,7 +21,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["probe_indices", "probe_errors", "CHEAP_MODES"]
+__all__ = ["probe_indices", "exact_rows", "projected_error", "probe_errors", "CHEAP_MODES"]
 
 CHEAP_MODES = ("mean", "strided")
 
@@ -31,6 +31,20 @@ def probe_indices(tokens: int, rows: int, device: torch.device | str = "cpu") ->
     if rows >= tokens:
         return torch.arange(tokens, device=device)
     return torch.linspace(0, tokens - 1, rows, device=device).round().long()
+
+
+def exact_rows(q: Tensor, k: Tensor, v: Tensor, scale: float, rows: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The probe rows' indices (R,), their logits (B, H, R, N) and exact outputs (B, H, R, d), in float32."""
+    index = probe_indices(q.shape[2], rows, q.device)
+    logits = q[:, :, index].float() @ k.float().transpose(-1, -2) * scale  # (B, H, R, N): R rows, never N x N
+    return index, logits, logits.softmax(dim=-1) @ v.float()
+
+
+def projected_error(exact: Tensor, estimate: Tensor, proj_weight: Tensor | None) -> Tensor:
+    """(B, H) squared error of ``estimate`` against the probe rows' ``exact`` outputs (B, H, R, d) through each head's
+    columns of the output projection, over the rows' own projected energy."""
+    energy = _projected_energy(exact, proj_weight)
+    return _projected_energy(exact - estimate.float(), proj_weight) / energy.clamp_min(1e-12)
 
 
 @torch.no_grad()
@@ -49,11 +63,9 @@ def probe_errors(q: Tensor, k: Tensor, v: Tensor, scale: float, proj_weight: Ten
         ``{mode: (B, H)}`` projected squared errors, ``{f"{mode}_relative": (B, H)}`` the same over the rows'
         projected energy, float32.
     """
-    B, H, N, d = v.shape
-    index = probe_indices(N, rows, q.device)
-    qs, kf, vf = q[:, :, index].float(), k.float(), v.float()  # (B, H, R, d), (B, H, N, d)
-    logits = qs @ kf.transpose(-1, -2) * scale  # (B, H, R, N): R rows, never N x N
-    exact = logits.softmax(dim=-1) @ vf  # (B, H, R, d)
+    N = v.shape[2]
+    _, logits, exact = exact_rows(q, k, v, scale, rows)
+    vf = v.float()
     kept = torch.arange(0, N, stride, device=q.device)
     strided = (logits[..., kept] + math.log(stride)).softmax(dim=-1) @ vf[:, :, kept]  # (B, H, R, d)
     estimates = {"mean": vf.mean(dim=2, keepdim=True).expand_as(exact), "strided": strided}

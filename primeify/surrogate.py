@@ -93,7 +93,7 @@ class SurrogateAttention(nn.Module):
         return self.kind == "linear"
 
     def forward(self, v: Tensor, r: Tensor, heads: Tensor, q: Tensor | None = None, k: Tensor | None = None, *,
-                seeds: Sequence[int] | None = None) -> Tensor:
+                seeds: Sequence[int] | None = None, at: Tensor | None = None) -> Tensor:
         """Surrogate outputs for P (sample, head) pairs.
 
         Args:
@@ -103,23 +103,25 @@ class SurrogateAttention(nn.Module):
             q, k: (P, N, d) queries and keys of the pairs; only the linear-attention kind reads them.
             seeds: one dropout seed per pair: while training, pair i's dropout mask is drawn from ``seeds[i]``
                 alone, whatever else is in the batch; None draws it from the global RNG (``nn.Dropout``).
+            at: (R,) the tokens whose outputs are wanted (the context still pools all N); None: every token.
 
         Returns:
-            (P, N, d) surrogate outputs, in v's dtype.
+            (P, N, d) surrogate outputs (P, R, d with ``at``), in v's dtype.
         """
-        if self.kind == "linear":
-            return _linear_attention(cast(Tensor, q), cast(Tensor, k), v)  # given for this kind (needs_qk)
+        if self.kind == "linear":  # q and k are given for this kind (needs_qk)
+            return _linear_attention(cast(Tensor, q) if at is None else cast(Tensor, q)[:, at], cast(Tensor, k), v)
         out_dtype, dtype = v.dtype, self.fc1_v.dtype
         v = v.to(dtype)
         if self.context == "mean":
             context = v.mean(dim=1, keepdim=True)  # (P, 1, d)
         else:
             context = torch.matmul(r.to(dtype).unsqueeze(-2), v)  # C_h: (P, 1, d)
+        tokens = v if at is None else v[:, at]  # (P, N or R, d)
         if not self.residual:
-            return context.expand_as(v).to(out_dtype)  # (P, N, d)
+            return context.expand_as(tokens).to(out_dtype)
         # The C_h half of the first layer, once per pair: (P, 1, 2h)
         per_head = torch.baddbmm(self.fc1_bias[heads].unsqueeze(1), context, self.fc1_c[heads])
-        hidden = torch.baddbmm(per_head, v, self.fc1_v[heads])  # (P, N, 2h)
+        hidden = torch.baddbmm(per_head, tokens, self.fc1_v[heads])  # (P, N or R, 2h)
         hidden = F.gelu(hidden)
         if self.training and seeds is not None:
             hidden = seeded_dropout(hidden, self.dropout.p, seeds)

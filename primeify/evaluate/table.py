@@ -3,7 +3,9 @@
 Rows per view count, on the same samples:
 
 - ``teacher``: the wrapped model under the ``exact`` policy (the original function);
-- ``prime``: the ``routed`` policy with the artifact's thresholds;
+- ``prime``: the ``routed`` policy with the artifact's thresholds (the paper's criterion, the router's saliency);
+- ``measured`` with a ``probe_budget``: the measured criterion (``probe``, `primeify.policy.ProbePolicy`): each
+  head to the cheapest mode whose error, estimated from a few exact attention rows, is under the budget;
 - ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``), drawn
   afresh for every layer and sample;
 - ``router+mean``: Prime's routers and thresholds, but every surrogate head mean-pooled instead
@@ -41,7 +43,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ROWS", "fidelity_table", "format_fidelity_table", "geometry_against", "first_sample"]
 
-ROWS = ("teacher", "prime", "random", "router+mean", "static", "merge", "prime+merge")  # in this order, where present
+ROWS = ("teacher", "prime", "measured", "random", "router+mean", "static", "merge", "prime+merge")  # in this order, where present
 
 
 def geometry_against(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
@@ -60,10 +62,12 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, merge: float | None,
-            merge_every: int, sample: int) -> dict[str, Pass]:
+            merge_every: int, sample: int, probe_budget: float | None) -> dict[str, Pass]:
     """Every row's forward of the ``sample``-th sample (the seed of its random heads: drawn afresh per sample)."""
     runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
             "prime": run_under(adapter.forward, model, images, "routed")}
+    if probe_budget is not None:
+        runs["measured"] = run_under(adapter.forward, model, images, "probe", budget=probe_budget)
     heads = heads_per_mode(runs["prime"].modes)
     total = sum(heads.values())
     fractions = tuple(heads[m] / total for m in MODE_NAMES)
@@ -85,13 +89,15 @@ def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, me
 @torch.no_grad()
 def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
                    point_stride: int = 4, device: str = "cpu", merge: float | None = None,
-                   merge_every: int = 1) -> dict[str, Any]:
+                   merge_every: int = 1, probe_budget: float | None = None) -> dict[str, Any]:
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
     (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known).
-    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan."""
+    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan; ``probe_budget``
+    the ``measured`` row at that budget (`primeify.calibrate.calibrate_probe_budget`)."""
     layers = prime_layers(model)
     static = all(layer.static_plan is not None for layer in layers.values())
-    names = [n for n in ROWS if (n != "static" or static) and (n not in ("merge", "prime+merge") or merge is not None)]
+    names = [n for n in ROWS if (n != "static" or static) and (n not in ("merge", "prime+merge") or merge is not None)
+             and (n != "measured" or probe_budget is not None)]
     table: dict[str, Any] = {}
     for count in views:
         samples = samples_for(count)
@@ -104,7 +110,7 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
             tokens = images.shape[1] * adapter.tokens_per_frame(H, W)
-            runs = _passes(adapter, model, images, static, merge, merge_every, index)
+            runs = _passes(adapter, model, images, static, merge, merge_every, index, probe_budget)
             geometry = {name: first_sample(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
@@ -129,16 +135,16 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
                                     "layer_cosines": _mean(rows[name]["per_layer"])}
                              for name in names}
         table[str(count)]["samples"] = len(samples)
-    return {"views": table, "point_stride": point_stride, "rows": names,
+    return {"views": table, "point_stride": point_stride, "rows": names, "probe_budget": probe_budget,
             **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
 
 
 def _cost(row: str, mix: dict[str, float], tokens: int, layer: PrimeAttention) -> float:
     """The row's attention FLOPs over exact attention's (`primeify.cost`): the router decides for ``prime`` and
-    ``router+mean``; the teacher is exact attention itself."""
+    ``router+mean``, the probe rows for ``measured``; the teacher is exact attention itself."""
     if row == "teacher":
         return 1.0
-    decision = "router" if row in ("prime", "router+mean", "prime+merge") else "none"
+    decision = "router" if row in ("prime", "router+mean", "prime+merge") else "probe" if row == "measured" else "none"
     return routing_cost(mix, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
                         surrogate_hidden=layer.config.surrogate_hidden, decision=decision)
 
