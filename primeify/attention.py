@@ -25,6 +25,7 @@ from .passthrough import PassThrough
 from .policy import (
     EXACT,
     MEAN,
+    STRIDED,
     SURROGATE,
     ExactPolicy,
     FixedPolicy,
@@ -40,6 +41,7 @@ from .probe import exact_rows, projected_error
 from .router import HeadRouter
 from .seeds import derive_seed
 from .spec import AttentionSpec
+from .strided import strided_keys
 from .surrogate import SurrogateAttention
 from .tuned import TunedProjections
 
@@ -88,7 +90,10 @@ class PrimeAttention(PassThrough):
         self.static_plan: StaticPolicy | None = None  # this layer's static plan, if it has one (`set_static_plan`)
         self.last_modes: Tensor | None = None  # (B, H) modes of the last forward
         self.last_saliency: Tensor | None = None  # (B, H) saliencies of the last routed forward
-        self.last_probe_errors: Tensor | None = None  # (B, H, 2) estimates of the last forward under ProbePolicy
+        self.last_probe_errors: Tensor | None = None  # (B, H, 3) estimates of the last forward under ProbePolicy
+        # (tokens per frame, special tokens per frame) of the current forward, for the strided mode's keys; set by
+        # the hook `primeify.wrap` puts on models whose adapter knows them, None otherwise.
+        self.frame_layout: tuple[int, int] | None = None
         # One seed per sample of the next forwards (the Distiller sets them): surrogate dropout is then a
         # function of the sample, not of the batch or the global RNG. None: ordinary dropout.
         self.dropout_seeds: list[int] | None = None
@@ -234,19 +239,27 @@ class PrimeAttention(PassThrough):
         """Saliencies (B, H) in the units the thresholds use: the router's own, or times N (relative)."""
         return s * tokens if self.config.saliency == "relative" else s
 
+    def strided_keys(self, tokens: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        """The strided mode's kept keys (K,) and logit biases (K,) at ``tokens`` tokens (`primeify.strided`), by the
+        frame layout of the current forward where the model's adapter gives it."""
+        per_frame, special = self.frame_layout or (None, 0)
+        return strided_keys(tokens, self.config.key_stride, per_frame, special, device)
+
     def _probe(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, rows: int) -> Tensor:
-        """Estimated errors (B, H, 2) of mean pooling and of the surrogate at ``rows`` exact probe rows per head,
-        through each head's columns of the output projection (`primeify.probe`)."""
+        """Estimated errors (B, H, 3) of mean pooling, the surrogate and the strided mode at ``rows`` exact probe
+        rows per head, through each head's columns of the output projection (`primeify.probe`)."""
         B, H, N, d = v.shape
-        index, _, exact = exact_rows(q, k, v, self.spec.scale(self.base), rows)  # (R,), _, (B, H, R, d)
+        index, logits, exact = exact_rows(q, k, v, self.spec.scale(self.base), rows)  # (R,), (B, H, R, N), (B, H, R, d)
         heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
         qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
         surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk, at=index)  # (B * H, R, d)
         proj = cast(nn.Linear, (self.tuned if self.tuned is not None else self.base).proj)
         weight = proj.weight  # (C, H * d)
         mean = v.float().mean(dim=2, keepdim=True).expand_as(exact)  # (B, H, R, d)
-        return torch.stack([projected_error(exact, mean, weight),
-                            projected_error(exact, surrogate.view(B, H, -1, d), weight)], dim=-1)
+        kept, bias = self.strided_keys(N, v.device)
+        strided = (logits[..., kept] + bias).softmax(dim=-1) @ v[:, :, kept].float()  # (B, H, R, d)
+        return torch.stack([projected_error(exact, mean, weight), projected_error(exact, surrogate.view(B, H, -1, d), weight),
+                            projected_error(exact, strided, weight)], dim=-1)
 
     # -- modes -------------------------------------------------------------------------------------
     def _attention(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -266,6 +279,13 @@ class PrimeAttention(PassThrough):
         if exact:
             out = self._attention(*(_gather(t, exact) for t in (q, k, v)))  # (1, E, N, d)
             for (b, h), head in zip(exact, out[0]):
+                y[b, :, h] = head
+        strided = _pairs(modes, STRIDED)
+        if strided:  # every query, over the kept keys only
+            kept, bias = self.strided_keys(q.shape[2], q.device)
+            out = self._attention(_gather(q, strided), _gather(k, strided)[:, :, kept], _gather(v, strided)[:, :, kept],
+                                  bias.to(q.dtype).view(1, 1, 1, -1))  # (1, P, N, d); the bias broadcast over queries
+            for (b, h), head in zip(strided, out[0]):
                 y[b, :, h] = head
         surrogate = _pairs(modes, SURROGATE)
         if surrogate and self.surrogate.can_write_pairs(v):  # inference: chunked, straight into y
@@ -296,7 +316,7 @@ class PrimeAttention(PassThrough):
         B, H, N, d = v.shape
         if len(plan.modes) != H:
             raise ValueError(f"{self.path or 'PrimeAttention'}: the static plan has {len(plan.modes)} heads, the layer {H}")
-        exact, surrogate, mean = plan.heads(EXACT), plan.heads(SURROGATE), plan.heads(MEAN)
+        exact, surrogate, mean, strided = plan.heads(EXACT), plan.heads(SURROGATE), plan.heads(MEAN), plan.heads(STRIDED)
         if not torch.compiler.is_compiling() and self.surrogate.can_write_pairs(v):  # eager inference: the routed path
             r = v.new_zeros(B, H, N, dtype=torch.promote_types(v.dtype, torch.float32))  # read at surrogate heads only
             for run in _runs(surrogate):  # views of q and k, run by run of adjacent heads: no gathered copies
@@ -305,6 +325,10 @@ class PrimeAttention(PassThrough):
         y = v.new_empty(B, N, H, d)  # one graph (torch.compile) or autograd: whole-tensor gathers and scatters
         if exact:
             y[:, :, exact] = self._attention(q[:, exact], k[:, exact], v[:, exact]).transpose(1, 2)  # (B, N, E, d)
+        if strided:
+            kept, bias = self.strided_keys(N, q.device)
+            y[:, :, strided] = self._attention(q[:, strided], k[:, strided][:, :, kept], v[:, strided][:, :, kept],
+                                               bias.to(q.dtype).view(1, 1, 1, -1)).transpose(1, 2)  # (B, N, Hs, d)
         if surrogate:
             qs, ks = q[:, surrogate], k[:, surrogate]  # (B, Hs, N, d)
             r = self.router(qs, ks, heads=surrogate)[0]  # (B, Hs, N)

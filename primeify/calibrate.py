@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from .compare import add_counts, heads_per_mode, run_under
 from .errors import InputError
 from .evaluate.metrics import depth_metrics, pose_metrics
+from .policy import ProbePolicy
 from .surgery import apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
 
 if TYPE_CHECKING:
@@ -73,7 +74,7 @@ def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Te
 
 @torch.no_grad()
 def calibrate_probe_budget(model: nn.Module, forward: Callable, batches: Iterable[Tensor], exact_fraction: float,
-                           rows: int = 64) -> float:
+                           rows: int = 64, cheap: tuple[str, ...] = ("mean", "surrogate")) -> float:
     """The `ProbePolicy` budget that sends ``exact_fraction`` of the (sample, layer, head) pairs of ``batches`` to
     exact attention: a head goes exact when even its better cheap mode's estimated error exceeds the budget, so
     the budget is that quantile of the better cheap mode's error, on the teacher's own hidden states (every layer
@@ -83,10 +84,11 @@ def calibrate_probe_budget(model: nn.Module, forward: Callable, batches: Iterabl
     layers = list(prime_layers(model, required=True).values())
     device = next(model.parameters()).device
     best = []
-    with temporary_policy(model, "probe", rows=rows), min_tokens_set_to(layers, 0):
+    policy = ProbePolicy(rows=rows, cheap=cheap)  # observing
+    with temporary_policy(model, "probe", rows=rows, cheap=cheap), min_tokens_set_to(layers, 0):
         for images in batches:
             forward(model, images.to(device))
-            best += [cast(Tensor, layer.last_probe_errors).amin(dim=-1).flatten().float().cpu() for layer in layers]
+            best += [policy.best_error(cast(Tensor, layer.last_probe_errors)).flatten().float().cpu() for layer in layers]
     errors = torch.cat(best)
     return float(torch.quantile(errors, 1.0 - exact_fraction)) if exact_fraction > 0 else float(errors.max()) + 1.0
 

@@ -18,7 +18,8 @@ SALIENCY_UNITS = ("absolute", "relative")
 CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
            "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear"),
            "tuned_projections": (True, False)}
-BOUNDS = {"router_hidden": (1, None), "surrogate_hidden": (1, None), "dropout": (0.0, 0.99), "min_tokens": (0, None),
+BOUNDS = {"key_stride": (1, None), "router_hidden": (1, None), "surrogate_hidden": (1, None), "dropout": (0.0, 0.99),
+          "min_tokens": (0, None),
           "soft_temperature": (1e-6, None), "seed": (0, None)}  # (minimum, maximum), inclusive
 
 
@@ -65,6 +66,8 @@ class PrimeConfig:
         tuned_projections: give the routed path its own float32 copy of each layer's q/k/v and output
             projections (`primeify.tuned.TunedProjections`), which distillation's stage 2 tunes
             (``distill.stage2.train_exact_projections``); ``base`` and the exact policy keep the original ones.
+        key_stride: the strided mode's stride: every query attends to each frame's special tokens and every
+            ``key_stride``-th patch token (`primeify.strided`).
         targets: module paths or ``re:`` patterns; required by the ``generic`` adapter and, for
             the other adapters, a replacement of the targets they find.
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
@@ -87,6 +90,7 @@ class PrimeConfig:
     residual: bool = True
     surrogate: str = "mlp"
     tuned_projections: bool = False
+    key_stride: int = 4
     targets: list[str] | None = None
     check_finite: bool = True
     min_tokens: int | str = 0

@@ -3,6 +3,7 @@
 Counted per head of N tokens and size d (multiply-adds count two):
 
 - exact: ``4 N^2 d`` (q k^T and the weights times V);
+- strided: ``4 N K d`` over the K kept keys, about ``N / key_stride`` (`primeify.strided`);
 - mean pooling: ``N d``;
 - surrogate: its context ``r V`` (``2 N d``) and its per-token MLPs over ``[v_i, C]`` (``8 N d h``, hidden h),
   plus the router that gives it ``r``;
@@ -28,11 +29,12 @@ def _router(tokens: int, d: int, hidden: int) -> float:
 
 
 def routing_cost(mix: dict[str, float], tokens: int, head_dim: int, *, router_hidden: int = 64,
-                 surrogate_hidden: int = 64, decision: str = "router", probe_rows: int = 64) -> float:
+                 surrogate_hidden: int = 64, decision: str = "router", probe_rows: int = 64,
+                 key_stride: int = 4) -> float:
     """Attention FLOPs of a mix (shares of heads per mode, summing to 1) over exact attention's, overhead included.
 
     Args:
-        mix: ``{"mean": share, "surrogate": share, "exact": share}``.
+        mix: shares of heads per mode (``mean``, ``surrogate``, ``strided``, ``exact``; a missing mode has none).
         tokens: N, the layer's sequence length.
         head_dim: d.
         router_hidden: the router's gated-pooling hidden size.
@@ -41,6 +43,7 @@ def routing_cost(mix: dict[str, float], tokens: int, head_dim: int, *, router_hi
             the router and ``probe_rows`` exact rows on every head) or ``"none"`` (a static plan or a fixed draw: the
             router only for surrogate heads).
         probe_rows: R, the probe rows per head of the ``probe`` decision.
+        key_stride: the strided mode's stride.
     """
     if decision not in DECISIONS:
         raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
@@ -48,7 +51,8 @@ def routing_cost(mix: dict[str, float], tokens: int, head_dim: int, *, router_hi
     exact = 4 * n * n * d
     router = _router(tokens, head_dim, router_hidden)
     surrogate = 2 * n * d + 8 * n * d * surrogate_hidden + (router if decision == "none" else 0.0)
-    per_head = mix.get("exact", 0.0) * exact + mix.get("surrogate", 0.0) * surrogate + mix.get("mean", 0.0) * n * d
+    per_head = (mix.get("exact", 0.0) * exact + mix.get("strided", 0.0) * exact / key_stride
+                + mix.get("surrogate", 0.0) * surrogate + mix.get("mean", 0.0) * n * d)
     if decision in ("router", "probe"):
         per_head += router
     if decision == "probe":

@@ -28,7 +28,7 @@ from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
 from .files import atomic_write, write_json
-from .policy import MODE_NAMES, RoutedPolicy, StaticPolicy, make_policy
+from .policy import THREE_MODES, RoutedPolicy, StaticPolicy, make_policy
 
 __all__ = ["save", "load", "read_artifact", "write_thresholds", "write_static_plan", "Artifact", "CONFIG_NAME",
            "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
@@ -115,7 +115,7 @@ class Artifact:
         shares = self.summary.get("held_out", {}).get("mix")
         if not shares:
             return 0.5, 0.42, 0.08
-        mean, surrogate, exact = (float(shares[m]) for m in MODE_NAMES)
+        mean, surrogate, exact = (float(shares.get(m, 0.0)) for m in THREE_MODES)
         return mean, surrogate, exact
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:

@@ -32,8 +32,8 @@ def plot_routing(report: dict, path: str) -> None:
     totals = [max(1, sum(c.values())) for c in layers.values()]
     fig, ax = plt.subplots(figsize=(max(6, len(layers) * 0.35), 4))
     bottom = [0.0] * len(layers)
-    for mode in ("mean", "surrogate", "exact"):
-        share = [c[mode] / t for c, t in zip(layers.values(), totals)]
+    for mode in ("mean", "surrogate", "strided", "exact"):
+        share = [c.get(mode, 0) / t for c, t in zip(layers.values(), totals)]
         ax.bar(range(len(layers)), share, bottom=bottom, label=mode)
         bottom = [b + v for b, v in zip(bottom, share)]
     ax.set(xlabel="global-attention layer", ylabel="share of heads", title=f"{report['backbone']}: routing per layer",

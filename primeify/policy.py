@@ -42,6 +42,10 @@ __all__ = [
     "SURROGATE",
     "EXACT",
     "MODE_NAMES",
+    "THREE_MODES",
+    "PROBED",
+    "COST_RANK",
+    "STRIDED",
     "BINARY",
     "PAPER_STAGE2",
     "ExactPolicy",
@@ -60,15 +64,20 @@ __all__ = [
 ]
 
 class Mode(IntEnum):
-    """A head's compute mode (an index into (B, H, 3) mode weights, and the value of ``last_modes``)."""
+    """A head's compute mode: the value of ``last_modes`` and of static plans, and for the paper's three modes an
+    index into (B, H, 3) soft-routing weights. ``STRIDED`` (exact softmax of every query over a strided subset of
+    the keys, `PrimeAttention`) came later, hence after ``EXACT``: values are not a cost order (`COST_RANK` is)."""
 
     MEAN = 0
     SURROGATE = 1
     EXACT = 2
+    STRIDED = 3
 
 
-MEAN, SURROGATE, EXACT = Mode.MEAN, Mode.SURROGATE, Mode.EXACT
-MODE_NAMES = tuple(mode.name.lower() for mode in Mode)  # ("mean", "surrogate", "exact")
+MEAN, SURROGATE, EXACT, STRIDED = Mode.MEAN, Mode.SURROGATE, Mode.EXACT, Mode.STRIDED
+MODE_NAMES = tuple(mode.name.lower() for mode in Mode)  # ("mean", "surrogate", "exact", "strided")
+THREE_MODES = ("mean", "surrogate", "exact")  # the paper's: what routed and soft policies choose among
+COST_RANK = {MEAN: 0, SURROGATE: 1, STRIDED: 2, EXACT: 3}  # cheapest first
 
 
 @dataclass(frozen=True)
@@ -136,12 +145,12 @@ class _ThresholdPolicy:
 class RoutedPolicy(_ThresholdPolicy):
     """``modes=BINARY`` routes every head below ``tau_high`` to mean pooling (no surrogate)."""
 
-    modes: tuple[str, ...] = MODE_NAMES
+    modes: tuple[str, ...] = THREE_MODES
     name: ClassVar[str] = "routed"
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        object.__setattr__(self, "modes", _check_modes(self.modes, (MODE_NAMES, BINARY)))
+        object.__setattr__(self, "modes", _check_modes(self.modes, (THREE_MODES, BINARY)))
 
     def assign(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
         """Modes (B, H) int64 from saliencies (B, H); the boundaries follow the paper's equation.
@@ -176,14 +185,14 @@ class SoftPolicy(_ThresholdPolicy):
     """
 
     temperature: float = PrimeConfig.soft_temperature
-    modes: tuple[str, ...] = MODE_NAMES
+    modes: tuple[str, ...] = THREE_MODES
     name: ClassVar[str] = "soft"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.temperature <= 0:
             raise InputError(f"soft temperature must be > 0, got {self.temperature}")
-        object.__setattr__(self, "modes", _check_modes(self.modes, (MODE_NAMES, PAPER_STAGE2, BINARY)))
+        object.__setattr__(self, "modes", _check_modes(self.modes, (THREE_MODES, PAPER_STAGE2, BINARY)))
 
     def weights(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
         """Mixture weights (B, H, 3) in mode order (mean, surrogate, exact).
@@ -268,20 +277,24 @@ class FixedPolicy:
         return modes
 
 
+PROBED = ("mean", "surrogate", "strided")  # the cheap modes a probe estimates, cheapest first: errors (B, H, 3)
+
+
 @dataclass(frozen=True)
 class ProbePolicy:
-    """The measured criterion: each (sample, head) to the cheapest mode whose error, estimated at ``rows`` exact probe
-    rows (`primeify.probe`), is at most ``budget``: mean pooling, else the surrogate, else exact attention.
+    """The measured criterion: each (sample, head) to the cheapest of the ``cheap`` modes whose error, estimated at
+    ``rows`` exact probe rows (`primeify.probe`), is at most ``budget``, else exact attention.
 
     The estimate is the rows' squared error through the head's slice of the output projection over their own
     projected energy, so a budget of 0.05 lets a mode change what the head adds to the layer by about 5 % (in
     energy) on the rows probed. ``budget=None`` observes: every head exact, each layer's estimates recorded
-    (``last_probe_errors``) on the teacher's own hidden states, for calibrating a budget
-    (`primeify.calibrate.calibrate_probe_budget`).
+    (``last_probe_errors``, (B, H, 3) in `PROBED` order) on the teacher's own hidden states, for calibrating a
+    budget (`primeify.calibrate.calibrate_probe_budget`).
     """
 
     budget: float | None = None
     rows: int = 64
+    cheap: tuple[str, ...] = ("mean", "surrogate")
     name: ClassVar[str] = "probe"
 
     def __post_init__(self) -> None:
@@ -289,13 +302,21 @@ class ProbePolicy:
             raise InputError(f"the probe budget must be a number >= 0, got {self.budget}")
         if self.rows < 1:
             raise InputError(f"probe rows must be >= 1, got {self.rows}")
+        cheap = tuple(self.cheap)
+        if not cheap or any(m not in PROBED for m in cheap):
+            raise InputError(f"the probe's cheap modes are among {PROBED}, got {self.cheap}")
+        object.__setattr__(self, "cheap", tuple(m for m in PROBED if m in cheap))  # cheapest first
+
+    def best_error(self, errors: Tensor) -> Tensor:
+        """(B, H): the smallest estimated error (B, H, 3) among the policy's cheap modes."""
+        return errors[..., [PROBED.index(m) for m in self.cheap]].amin(dim=-1)
 
     def assign(self, errors: Tensor) -> Tensor:
-        """Modes (B, H) from estimated errors (B, H, 2) of (mean pooling, the surrogate)."""
+        """Modes (B, H) from estimated errors (B, H, 3) in `PROBED` order."""
         budget = math.inf if self.budget is None else self.budget
         modes = torch.full(errors.shape[:-1], int(EXACT), dtype=torch.long, device=errors.device)
-        modes[errors[..., 1] <= budget] = SURROGATE
-        modes[errors[..., 0] <= budget] = MEAN
+        for mode in reversed(self.cheap):  # the cheapest mode under the budget is written last
+            modes[errors[..., PROBED.index(mode)] <= budget] = int(Mode[mode.upper()])
         return modes
 
 
@@ -309,8 +330,8 @@ class StaticPolicy:
     def __post_init__(self) -> None:
         modes = tuple(int(m) for m in self.modes)
         if not modes or any(m not in tuple(Mode) for m in modes):
-            raise InputError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate) or 2 (exact); "
-                             f"got {self.modes}")
+            raise InputError(f"a static plan needs one mode per head, each 0 (mean), 1 (surrogate), 2 (exact) or 3 "
+                             f"(strided); got {self.modes}")
         object.__setattr__(self, "modes", modes)
 
     def heads(self, mode: int) -> list[int]:
@@ -366,5 +387,5 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
 
 def _config_defaults(fields: list[str], config: PrimeConfig) -> dict[str, Any]:
     """The values of a policy's ``fields`` that the build config decides (it never changes after wrapping)."""
-    defaults = {"modes": BINARY if config.routing == "binary" else MODE_NAMES, "temperature": config.soft_temperature}
+    defaults = {"modes": BINARY if config.routing == "binary" else THREE_MODES, "temperature": config.soft_temperature}
     return {name: value for name, value in defaults.items() if name in fields}

@@ -65,7 +65,7 @@ def _stage(epochs: int, lr: float) -> dict[str, Field]:
 # lengths (README, "Routing across lengths").
 RECIPE_SURGERY_DEFAULTS = {"min_tokens": "auto", "saliency": "relative"}
 _SURGERY_KEYS = ("router_hidden", "surrogate_hidden", "dropout", "targets", "min_tokens", "saliency", "routing", "query",
-                 "context", "residual", "surrogate")
+                 "context", "residual", "surrogate", "key_stride")
 
 
 def surgery_schema() -> dict[str, Field]:

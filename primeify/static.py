@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from .errors import InputError
-from .policy import EXACT, MEAN, MODE_NAMES, StaticPolicy  # StaticPolicy lives with the other policies
+from .policy import COST_RANK, MODE_NAMES, Mode, StaticPolicy  # StaticPolicy lives with the other policies
 
 if TYPE_CHECKING:
     from .attention import PrimeAttention
@@ -28,7 +28,7 @@ __all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "plan_by_damage", "
 
 
 def mode_statistics(layers: dict[str, PrimeAttention], run: Callable[[Any], object], inputs: Iterable[Any]) -> dict[str, Tensor]:
-    """Per layer, how often each head took each mode: (H, 3) counts over ``run(x)`` for every x of ``inputs``.
+    """Per layer, how often each head took each mode: (H, modes) counts over ``run(x)`` for every x of ``inputs``.
 
     ``layers`` are the model's Prime layers (`primeify.prime_layers`), already under the policy whose
     decisions are counted (the routed one); each sample of a batch counts once.
@@ -40,7 +40,7 @@ def mode_statistics(layers: dict[str, PrimeAttention], run: Callable[[Any], obje
             modes = layer.last_modes  # (B, H)
             if modes is None:
                 continue
-            one_hot = torch.nn.functional.one_hot(modes.cpu(), len(MODE_NAMES)).sum(0)  # (H, 3)
+            one_hot = torch.nn.functional.one_hot(modes.cpu(), len(MODE_NAMES)).sum(0)  # (H, modes)
             counts[path] = counts.get(path, torch.zeros_like(one_hot)) + one_hot
     return counts
 
@@ -57,10 +57,11 @@ def derive_plan(counts: dict[str, Tensor], stability: float = 0.9) -> tuple[dict
     plan: dict[str, tuple[int, ...]] = {}
     stable = total = 0
     for path, c in counts.items():
-        share = c.double() / c.sum(-1, keepdim=True).clamp_min(1)  # (H, 3)
+        share = c.double() / c.sum(-1, keepdim=True).clamp_min(1)  # (H, modes)
         top_share, top = share.max(dim=-1)
-        frequent = share > 1.0 - stability  # (H, 3) modes taken in a real share of the passes
-        costliest = torch.where(frequent, torch.arange(len(MODE_NAMES)), torch.tensor(int(MEAN))).amax(-1)  # (H,)
+        frequent = share > 1.0 - stability  # (H, modes) modes taken in a real share of the passes
+        rank = torch.tensor([COST_RANK[Mode(m)] for m in range(len(MODE_NAMES))])  # (modes,) cost rank of each mode
+        costliest = torch.where(frequent, rank, -1).argmax(-1)  # (H,) the costliest frequent mode
         modes = torch.where(top_share >= stability, top, costliest)
         plan[path] = tuple(int(m) for m in modes)
         stable += int((top_share >= stability).sum())
@@ -69,19 +70,21 @@ def derive_plan(counts: dict[str, Tensor], stability: float = 0.9) -> tuple[dict
     return plan, {"stability": stability, "heads": heads, "stable_heads": stable, "total_heads": total}
 
 
-def plan_by_damage(report: dict[str, Any], exact_share: float, metric: str = "output") -> tuple[dict[str, tuple[int, ...]],
-                                                                                               dict[str, Any]]:
-    """A static plan from measured head damage (`primeify.analyze.damage.head_damage`): the budget of exact heads
-    goes where making a head cheap does the most damage, and every other head takes its least damaging cheap mode.
+def plan_by_damage(report: dict[str, Any], exact_share: float, metric: str = "output",
+                   key_stride: int = 4) -> tuple[dict[str, tuple[int, ...]], dict[str, Any]]:
+    """A static plan from measured head damage (`primeify.analyze.damage.head_damage`): a cost budget spent where
+    it removes the most measured damage, every head in one mode (a multiple-choice knapsack over heads and modes).
 
-    The cheap modes' cost is linear in the tokens, the exact mode's quadratic, so only exact heads spend the
-    budget, and the knapsack over heads and modes (each head one mode, at most ``exact_share`` of all heads exact,
-    least total damage) is solved exactly by taking the heads whose best cheap mode still does the most damage.
+    A head not made cheap costs one exact head; a strided head ``1 / key_stride`` of one (its keys); mean pooling
+    and the surrogate are linear in the tokens and cost nothing against the budget. Damages are taken as adding up
+    over heads (each was measured alone), and the knapsack is solved exactly by dynamic programming over the budget
+    in units of a strided head.
 
     Args:
-        report: ``head_damage``'s report.
-        exact_share: the share of all heads that may run exact, as a fraction in [0, 1] (rounded to whole heads).
+        report: ``head_damage``'s report; the modes it measured are the cheap modes a head may take.
+        exact_share: the budget, as the share of all heads that could run exact with it (in [0, 1]).
         metric: which measured damage to minimise (`DAMAGE_METRICS`: "output", "abs_rel", "auc_drop", "cd").
+        key_stride: the strided mode's stride (its heads' cost).
 
     Returns:
         The plan (layer path -> one mode per head) and its summary: heads per mode, the budget, the metric.
@@ -89,24 +92,28 @@ def plan_by_damage(report: dict[str, Any], exact_share: float, metric: str = "ou
     if not 0.0 <= exact_share <= 1.0:
         raise InputError(f"exact_share must be in [0, 1], got {exact_share}")
     heads = report["heads"]
-    best = []  # (damage of the head's least damaging cheap mode, that mode)
+    units = {"mean": 0, "surrogate": 0, "strided": 1, "exact": key_stride}  # cost in strided heads
+    budget = round(exact_share * len(heads) * key_stride)
+    # best[c] = (least total damage, modes) of the heads so far at a cost of at most c units
+    best: list[tuple[float, tuple[str, ...]]] = [(0.0, ())] * (budget + 1)
     for h in heads:
-        mode, values = min(h["damage"].items(), key=lambda item: (item[1][metric], MODE_NAMES.index(item[0])))
-        best.append((values[metric], MODE_NAMES.index(mode)))
-    budget = round(exact_share * len(heads))
-    exact = set(sorted(range(len(heads)), key=lambda i: -best[i][0])[:budget])
+        options = {**{m: v[metric] for m, v in h["damage"].items()}, "exact": 0.0}
+        best = [min(((best[c - units[m]][0] + d, best[c - units[m]][1] + (m,)) for m, d in options.items()
+                     if units[m] <= c), key=lambda option: option[0]) for c in range(budget + 1)]
+    chosen = best[budget][1]
     modes: dict[str, list[int]] = {}
-    for i, h in enumerate(heads):
-        modes.setdefault(h["layer"], []).append(int(EXACT) if i in exact else best[i][1])
+    for h, mode in zip(heads, chosen):
+        modes.setdefault(h["layer"], []).append(MODE_NAMES.index(mode))
     plan = {path: tuple(m) for path, m in modes.items()}
-    counts = {name: sum(m == i for m in sum(plan.values(), ())) for i, name in enumerate(MODE_NAMES)}
-    return plan, {"by": "damage", "metric": metric, "exact_share": exact_share, "heads": counts, "total_heads": len(heads)}
+    counts = {name: chosen.count(name) for name in MODE_NAMES}
+    return plan, {"by": "damage", "metric": metric, "exact_share": exact_share, "key_stride": key_stride,
+                  "heads": counts, "total_heads": len(heads), "damage": best[budget][0]}
 
 
 def format_plan(summary: dict[str, Any]) -> str:
     """One line: heads per mode, and how the plan was made (stable heads, or measured damage)."""
     heads, total = summary["heads"], max(1, summary["total_heads"])
-    mix = " / ".join(f"{heads[m]} {m}" for m in MODE_NAMES)
+    mix = " / ".join(f"{heads[m]} {m}" for m in MODE_NAMES if heads[m] or m != "strided")
     line = f"static plan: {mix} heads ({100 * heads['exact'] / total:.1f} % exact)"
     if summary.get("by") == "damage":
         return f"{line}; exact where making a head cheap does the most measured damage ({summary['metric']})"

@@ -9,19 +9,23 @@ parameter's ``requires_grad``.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import nn
+from torch.utils.hooks import RemovableHandle
 
 from .attention import PrimeAttention
 from .config import PrimeConfig
 from .errors import AlreadyWrappedError, InputError, MergingError, NotWrappedError
 from .gate import CACHE_NAME, AutoGate
 from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
+
+if TYPE_CHECKING:
+    from primeify.adapters import Adapter
 
 __all__ = ["wrap", "unwrap", "set_policy", "temporary_policy", "apply_thresholds", "routing_report", "mode_counts",
            "format_routing_report",
@@ -35,6 +39,7 @@ class WrapState:
     backbone: str
     config: PrimeConfig
     requires_grad: dict[str, bool]
+    hooks: list[RemovableHandle] = field(default_factory=list)  # the model's hooks wrap added; unwrap removes them
 
 
 def prime_layers(model: nn.Module, *, required: bool = False) -> dict[str, PrimeAttention]:
@@ -66,7 +71,7 @@ def wrap(
         ArtifactError: before anything in ``model`` has changed.
         MergingError: the model is token-merged (`primeify.merge_tokens`): wrap first, then merge.
     """
-    from primeify.adapters import find_targets
+    from primeify.adapters import Adapter, find_targets
 
     from .export import read_artifact
 
@@ -97,11 +102,29 @@ def wrap(
         replace_module(model, path, prime)
         for param in prime.prime_parameters().values():
             param.requires_grad_(True)
-    setattr(model, "primeify_state", WrapState(adapter.name, config, flags))  # a plain attribute: no Module or Tensor
+    state = WrapState(adapter.name, config, flags)
+    if isinstance(adapter, Adapter):  # it knows the frame layout, whose special tokens the strided mode keeps
+        state.hooks.append(model.register_forward_pre_hook(_frame_layout_hook(adapter, list(primes.values())),
+                                                           with_kwargs=True))
+    setattr(model, "primeify_state", state)  # a plain attribute: no Module or Tensor
     if loaded is not None:
         loaded.load_into(primes)
     share_gate(model, AutoGate(loaded.path / CACHE_NAME, loaded.mix) if loaded is not None else AutoGate())
     return model
+
+
+def _frame_layout_hook(adapter: Adapter, layers: list[PrimeAttention]) -> Callable[..., None]:
+    """A forward pre-hook giving ``layers`` the (tokens per frame, special tokens) of the images, the first tensor
+    argument of at least 4 dimensions (..., 3, H, W); None without one, and the strided mode keeps every
+    ``key_stride``-th token of the sequence instead."""
+    def hook(module: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        images = next((a for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor) and a.ndim >= 4), None)
+        layout = None if images is None else (adapter.tokens_per_frame(images.shape[-2], images.shape[-1]),
+                                              adapter.special_tokens)
+        for layer in layers:
+            layer.frame_layout = layout
+
+    return hook
 
 
 def share_gate(model: nn.Module, gate: AutoGate) -> None:
@@ -119,6 +142,8 @@ def unwrap(model: nn.Module) -> nn.Module:
         replace_module(model, path, prime.base)
     state: WrapState | None = model.__dict__.pop("primeify_state", None)
     if state is not None:
+        for hook in state.hooks:
+            hook.remove()
         for name, param in model.named_parameters():
             param.requires_grad_(state.requires_grad.get(name, param.requires_grad))
     return model
@@ -190,7 +215,7 @@ def routing_report(model: nn.Module) -> list[dict[str, Any]]:
     rows = []
     for path, layer in prime_layers(model, required=True).items():
         modes = layer.last_modes
-        counts = [0, 0, 0] if modes is None else torch.bincount(modes.flatten(), minlength=3).tolist()
+        counts = [0] * len(MODE_NAMES) if modes is None else torch.bincount(modes.flatten(), minlength=len(MODE_NAMES)).tolist()
         rows.append({
             "layer": path,
             "policy": layer.policy.name,
@@ -203,16 +228,17 @@ def routing_report(model: nn.Module) -> list[dict[str, Any]]:
 
 def format_routing_report(rows: list[dict[str, Any]]) -> str:
     """The routing report as a plain-text table with a total row."""
-    header = f"{'layer':<40} {'policy':>7} {'mean':>6} {'surr.':>6} {'exact':>6} {'exact %':>8}"
+    header = (f"{'layer':<40} {'policy':>7} {'mean':>6} {'surr.':>6} {'exact':>6} {'strid.':>6} {'exact %':>8}")
     lines = [header, "-" * len(header)]
-    totals = [0, 0, 0]
-    for row in rows:
-        counts = [row[m] for m in MODE_NAMES]
-        totals = [t + c for t, c in zip(totals, counts)]
-        share = 100 * counts[2] / max(1, sum(counts))
-        lines.append(f"{row['layer']:<40} {row['policy']:>7} {counts[0]:>6} {counts[1]:>6} {counts[2]:>6} {share:>7.1f}%")
-    share = 100 * totals[2] / max(1, sum(totals))
-    lines.append(f"{'total':<40} {'':>7} {totals[0]:>6} {totals[1]:>6} {totals[2]:>6} {share:>7.1f}%")
+    totals = dict.fromkeys(MODE_NAMES, 0)
+    for row in [*rows, {"layer": "total", "policy": "", **{m: 0 for m in MODE_NAMES}}]:
+        if row["layer"] == "total":
+            row = {**row, **totals}
+        else:
+            totals = {m: totals[m] + row[m] for m in MODE_NAMES}
+        share = 100 * row["exact"] / max(1, sum(row[m] for m in MODE_NAMES))
+        lines.append(f"{row['layer']:<40} {row['policy']:>7} {row['mean']:>6} {row['surrogate']:>6} {row['exact']:>6} "
+                     f"{row['strided']:>6} {share:>7.1f}%")
     return "\n".join(lines)
 
 

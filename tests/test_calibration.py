@@ -142,7 +142,8 @@ def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tm
     assert main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--samples", "1", "--views", "3",
                  "--merge", "0.5", "--merge-every", "2", "--json"]) == 0
     table = json.loads(capsys.readouterr().out)
-    assert table["rows"] == ["teacher", "prime", "random", "router+mean", "static", "merge", "prime+merge"]
+    assert table["rows"] == ["teacher", "prime", "measured", "random", "router+mean", "static", "merge", "prime+merge"]
+    assert table["views"]["3"]["teacher"]["cost"] == 1.0 and table["probe_budget"] >= 0
     assert table["merge"] == {"ratio": 0.5, "plan_every": 2} and table["views"]["3"]["merge"]["mix"]["exact"] == 1.0
     with pytest.raises(SystemExit) as exit_info:
         main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--policy", "static", "--merge", "0.5"])

@@ -101,9 +101,10 @@ def test_merging_a_wrapped_model_merges_before_routing_and_each_undo_gives_back_
     assert all(layer.last_modes is not None for layer in primeify.prime_layers(model).values())
     assert primeify.unmerge_tokens(model) is model
     assert attention_modules(model, "vggt") == primes and not primeify.merged_layers(model)
-    assert not model._forward_pre_hooks and not hasattr(model, "primeify_merge_state")
+    wraps = [hook.id for hook in model.primeify_state.hooks]  # wrap's own (the frame layout), not merging's
+    assert list(model._forward_pre_hooks) == wraps and not hasattr(model, "primeify_merge_state")
     primeify.unwrap(model)
-    assert attention_modules(model, "vggt") == originals
+    assert attention_modules(model, "vggt") == originals and not model._forward_pre_hooks
 
 
 def test_unwrap_inside_merging_keeps_merging_around_the_originals():

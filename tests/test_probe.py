@@ -67,7 +67,7 @@ def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changin
         primeify.set_policy(model, "probe")  # no budget: observe
         assert torch.equal(model(x), exact)
         errors = [layer.last_probe_errors for layer in layers]
-        assert all(e.shape == (2, layer.num_heads, 2) and (e >= 0).all() for e, layer in zip(errors, layers))
+        assert all(e.shape == (2, layer.num_heads, 3) and (e >= 0).all() for e, layer in zip(errors, layers))
         primeify.set_policy(model, "probe", budget=float("inf"))
         model(x)
         assert all((layer.last_modes == MEAN).all() for layer in layers)

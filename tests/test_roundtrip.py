@@ -36,7 +36,7 @@ CONVERSIONS = {
     "binary-absolute-fixed": ["surgery.routing=binary", "surgery.query=mean", "surgery.saliency=absolute",
                               "export.thresholds=fixed", "export.tau_low=0.03", "export.tau_high=0.06"],
     "tuned-mean-context": ["distill.stage2.train_exact_projections=true", "surgery.context=mean", "surgery.min_tokens=20"],
-    "no-residual": ["surgery.residual=false", "surgery.router_hidden=8"],
+    "no-residual": ["surgery.residual=false", "surgery.router_hidden=8", "surgery.key_stride=2"],
     "linear-surrogate": ["surgery.surrogate=linear", "surgery.surrogate_hidden=8", "distill.stage2.mix=all"],
 }
 
@@ -44,6 +44,12 @@ CONVERSIONS = {
 def _static(model):
     plan, _ = plan_on(get_adapter("vggt").forward, model, [torch.rand(1, 2, 3, 28, 28)])
     apply_plan(model, plan)
+
+
+def _strided_plan(model):
+    """Every mode somewhere: heads strided, exact, mean and surrogate in turn."""
+    apply_plan(model, {p: tuple((3, 2, 0, 1)[h % 4] for h in range(layer.num_heads))
+                       for p, layer in primeify.prime_layers(model).items()})
 
 
 def _per_layer_thresholds(model):
@@ -54,6 +60,7 @@ def _per_layer_thresholds(model):
 # Settings changed in memory on the loaded "defaults" artifact, then saved with primeify.save.
 CHANGES = {
     "static-plan": _static,  # from samples shorter than any gate: plan_on lifts it
+    "strided-plan": _strided_plan,
     "runtime-min-tokens": lambda model: [layer.set_min_tokens(4096) for layer in primeify.prime_layers(model).values()],
     "applied-thresholds": lambda model: primeify.apply_thresholds(model, 0.5, 3.0),
     "per-layer-thresholds": _per_layer_thresholds,
@@ -66,6 +73,7 @@ OPTION_CASES = {
     "surgery.routing": "binary-absolute-fixed", "surgery.query": "binary-absolute-fixed",
     "surgery.context": "tuned-mean-context", "surgery.residual": "no-residual", "surgery.surrogate": "linear-surrogate",
     "distill.stage2.train_exact_projections": "tuned-mean-context", "distill.stage2.mix": "linear-surrogate",
+    "surgery.key_stride": "no-residual",
     "export.thresholds": "binary-absolute-fixed", "export.tau_low": "binary-absolute-fixed",
     "export.tau_high": "binary-absolute-fixed",
 }

@@ -27,7 +27,7 @@ from ..attention import PrimeAttention
 from ..compare import heads_per_mode
 from ..merge_plan import shared_plans
 from ..merging import MergedAttention
-from ..policy import MODE_NAMES, StaticPolicy
+from ..policy import THREE_MODES, StaticPolicy
 from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
@@ -266,7 +266,7 @@ def _mix(model: nn.Module) -> tuple[float, float, float]:
     """Shares of all heads of all layers in each mode, in the last forward."""
     heads = heads_per_mode(mode_counts(model))
     total = max(1, sum(heads.values()))
-    mean, surrogate, exact = (heads[m] / total for m in MODE_NAMES)
+    mean, surrogate, exact = (heads[m] / total for m in THREE_MODES)
     return mean, surrogate, exact
 
 

@@ -63,10 +63,10 @@ def merge_arguments(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def cheap_modes(text: str) -> tuple[str, ...]:
-    """Comma-separated cheap modes (``mean``, ``surrogate``), in the order given."""
+    """Comma-separated cheap modes (``mean``, ``surrogate``, ``strided``), in the order given."""
     modes = tuple(text.split(","))
-    if any(m not in ("mean", "surrogate") for m in modes):
-        raise argparse.ArgumentTypeError(f"expected cheap modes among mean,surrogate, got {text!r}")
+    if any(m not in ("mean", "surrogate", "strided") for m in modes):
+        raise argparse.ArgumentTypeError(f"expected cheap modes among mean,surrogate,strided, got {text!r}")
     return modes
 
 

@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..attention import PrimeAttention
 from ..errors import InputError, InputNotFoundError
-from ..policy import BINARY, MODE_NAMES, PAPER_STAGE2
+from ..policy import BINARY, PAPER_STAGE2, THREE_MODES
 from ..seeds import derive_seed
 from ..surgery import prime_layers, set_policy
 from .checkpoint import (
@@ -226,7 +226,7 @@ class Distiller:
         """The soft mixture: binary routing mixes mean and exact; else the recipe's mix."""
         if next(iter(layers.values())).config.routing == "binary":
             return BINARY
-        return MODE_NAMES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
+        return THREE_MODES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
 
     def projections(self) -> dict[str, nn.Parameter]:
         """The routed path's tuned q/k/v and output projections (`primeify.tuned`), which stage 2 trains, by model name;

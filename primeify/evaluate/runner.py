@@ -86,7 +86,8 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
     shares = {k: v / total for k, v in heads.items()}
     layer = next(iter(prime_layers(model).values()))
     cost = routing_cost(shares, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
-                        surrogate_hidden=layer.config.surrogate_hidden, decision="router" if policy == "routed" else "none")
+                        surrogate_hidden=layer.config.surrogate_hidden, decision="router" if policy == "routed" else "none",
+                        key_stride=layer.config.key_stride)
     return {
         "samples": len(output_rows),
         "routing": {"policy": policy, "mix": shares, "layers": mix, "cost": cost, "tokens": tokens},
@@ -105,10 +106,10 @@ def format_evaluation(report: dict[str, Any]) -> str:
                  + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items())
                  + f"; cost {report['routing']['cost']:.3f} of exact attention's FLOPs at {report['routing']['tokens']} "
                  "tokens, routing included")
-    lines += ["", f"{'layer':<44} {'mean':>5} {'surr':>5} {'exact':>5} {'cosine':>8} {'rel err':>8}"]
+    lines += ["", f"{'layer':<44} {'mean':>5} {'surr':>5} {'strid':>5} {'exact':>5} {'cosine':>8} {'rel err':>8}"]
     for path, counts in report["routing"]["layers"].items():
         fid = report["layer_fidelity"][path]
-        lines.append(f"{path:<44} {counts['mean']:>5} {counts['surrogate']:>5} {counts['exact']:>5} "
+        lines.append(f"{path:<44} {counts['mean']:>5} {counts['surrogate']:>5} {counts['strided']:>5} {counts['exact']:>5} "
                      f"{fid['cosine']:>8.4f} {fid['rel_error']:>8.4f}")
     lines += ["", "fidelity to the teacher (Prime vs teacher predictions):"]
     lines.append("  " + ", ".join(f"{k} {v:.4f}" for k, v in report["fidelity"].items()))

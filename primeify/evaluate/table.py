@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from ..compare import Pass, heads_per_mode, run_under
 from ..cost import routing_cost
 from ..merging import merge_tokens, unmerge_tokens
-from ..policy import BINARY, MODE_NAMES
+from ..policy import BINARY, MODE_NAMES, THREE_MODES
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
@@ -70,7 +70,7 @@ def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, me
         runs["measured"] = run_under(adapter.forward, model, images, "probe", budget=probe_budget)
     heads = heads_per_mode(runs["prime"].modes)
     total = sum(heads.values())
-    fractions = tuple(heads[m] / total for m in MODE_NAMES)
+    fractions = tuple(heads[m] / total for m in THREE_MODES)  # routing chooses among the paper's three
     runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random",
                                 seed=sample)
     runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
@@ -146,7 +146,8 @@ def _cost(row: str, mix: dict[str, float], tokens: int, layer: PrimeAttention) -
         return 1.0
     decision = "router" if row in ("prime", "router+mean", "prime+merge") else "probe" if row == "measured" else "none"
     return routing_cost(mix, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
-                        surrogate_hidden=layer.config.surrogate_hidden, decision=decision)
+                        surrogate_hidden=layer.config.surrogate_hidden, decision=decision,
+                        key_stride=layer.config.key_stride)
 
 
 def first_sample(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -161,9 +162,9 @@ def _shares(mix: dict[str, int]) -> dict[str, float]:
 
 def format_fidelity_table(table: dict[str, Any]) -> str:
     """One line per view count and row: mix, against ground truth, against the teacher."""
-    head = (f"{'views':>5} {'row':<12} {'mean':>5} {'surr':>5} {'exact':>5} {'cost':>5} | {'AbsRel':>7} {'AUC@30':>7} "
-            f"{'CD':>7} | {'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
-    lines = [f"{'':>46}| {'against ground truth':^23} | {'against the teacher':^31}", head]
+    head = (f"{'views':>5} {'row':<12} {'mean':>5} {'surr':>5} {'strid':>5} {'exact':>5} {'cost':>5} | {'AbsRel':>7} "
+            f"{'AUC@30':>7} {'CD':>7} | {'AbsRel':>7} {'AUC@30':>7} {'CD':>7} {'cosine':>7}")
+    lines = [f"{'':>52}| {'against ground truth':^23} | {'against the teacher':^31}", head]
     for count, rows in table["views"].items():
         for name in table.get("rows", ROWS[:4]):
             r = rows[name]
@@ -173,7 +174,8 @@ def format_fidelity_table(table: dict[str, Any]) -> str:
                 return f"{d[key]:>7.4f}" if key in d else f"{'-':>7}"
 
             lines.append(f"{count:>5} {name:<12} {100 * m['mean']:>4.0f}% {100 * m['surrogate']:>4.0f}% "
-                         f"{100 * m['exact']:>4.1f}% {r['cost']:>5.3f} | {cell(gt, 'abs_rel')} {cell(gt, 'auc@30')} "
+                         f"{100 * m['strided']:>4.0f}% {100 * m['exact']:>4.1f}% {r['cost']:>5.3f} | {cell(gt, 'abs_rel')} "
+                         f"{cell(gt, 'auc@30')} "
                          f"{cell(gt, 'cd')} | {cell(te, 'abs_rel')} {cell(te, 'auc@30')} {cell(te, 'cd')} "
                          f"{r['layer_cosine']:>7.4f}")
     if "merge" in table:

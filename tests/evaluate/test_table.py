@@ -17,7 +17,8 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
         randomize_(layer.router, seed)
     table = fidelity_table(adapter, model, [3], lambda views: [SyntheticScenes(2, views, 28, 28, seed=9)[i] for i in range(2)])
     rows = table["views"]["3"]
-    assert set(ROWS[:4]) <= set(rows) and rows["samples"] == 2 and "merge" not in rows
+    assert {"teacher", "prime", "random", "router+mean"} <= set(rows) and rows["samples"] == 2 and "merge" not in rows
+    assert "measured" not in rows and set(rows) <= {*ROWS, "samples"}  # the measured criterion needs a budget
     assert rows["teacher"]["mix"]["exact"] == 1.0 and rows["teacher"]["layer_cosine"] == 1.0
     assert rows["router+mean"]["mix"]["surrogate"] == 0.0
     assert rows["router+mean"]["mix"]["exact"] == pytest.approx(rows["prime"]["mix"]["exact"])
@@ -27,6 +28,10 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
     assert list(per_layer) == adapter.targets(model) and sum(per_layer.values()) / 2 == pytest.approx(
         rows["prime"]["layer_cosine"])
     assert "router+mean" in format_fidelity_table(table)
+    assert rows["prime"]["cost"] > 0 and rows["teacher"]["cost"] == 1.0  # at 27 tokens routing costs more than exact
+    free = fidelity_table(adapter, model, [3], lambda views: [SyntheticScenes(1, views, 28, 28, seed=9)[0]],
+                          probe_budget=float("inf"))["views"]["3"]["measured"]
+    assert free["mix"]["mean"] == 1.0 and free["cost"] > 0  # nothing exact: only the decision costs
 
 
 def test_merging_rows_at_ratio_zero_are_the_teacher_and_prime_and_the_static_row_follows_its_plan():
