@@ -216,7 +216,7 @@ class PrimeAttention(PassThrough):
                 y = self._soft(q, k, v, r, self.policy.weights(s, self.thresholds))
                 modes = self.policy.assign(s, self.thresholds)
             elif isinstance(self.policy, ProbePolicy):  # the measured criterion: estimated errors decide
-                self.last_probe_errors = self._probe(q, k, v, r, self.policy.rows)
+                self.last_probe_errors = self.probe_errors(q, k, v, r, self.policy.rows)
                 modes = self.policy.assign(self.last_probe_errors)
                 if self.policy.budget is None:  # observing: the original output, the estimates recorded
                     self._record(torch.full_like(modes, EXACT), s)
@@ -245,9 +245,15 @@ class PrimeAttention(PassThrough):
         per_frame, special = self.frame_layout or (None, 0)
         return strided_keys(tokens, self.config.key_stride, per_frame, special, device)
 
-    def _probe(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, rows: int) -> Tensor:
-        """Estimated errors (B, H, 3) of mean pooling, the surrogate and the strided mode at ``rows`` exact probe
-        rows per head, through each head's columns of the output projection (`primeify.probe`)."""
+    def probe_errors(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, rows: int = 64) -> Tensor:
+        """Estimated errors (B, H, 3) of mean pooling, the surrogate and the strided mode (`PROBED` order) at
+        ``rows`` exact probe rows per head, as shares of the layer's output energy (`primeify.probe`).
+
+        Args:
+            q, k, v: (B, H, N, d) of this layer.
+            r: (B, H, N) the router's routing vectors (the surrogate's context).
+            rows: probe rows per head.
+        """
         B, H, N, d = v.shape
         index, logits, exact = exact_rows(q, k, v, self.spec.scale(self.base), rows)  # (R,), (B, H, R, N), (B, H, R, d)
         heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair

@@ -1,11 +1,12 @@
-"""Probe rows: the estimated errors of the cheap modes, against a float64 computation written per row."""
+"""Probe rows: the estimated errors of the cheap modes, against a float64 computation written per row; the probe
+policy and its calibrated budget."""
 
 import math
 
 import torch
 from torch.testing import assert_close
 
-from primeify.probe import probe_errors, probe_indices
+from primeify.probe import exact_rows, probe_indices, projected_error
 
 
 def test_probe_rows_spread_over_the_sequence_and_take_every_token_when_few():
@@ -13,38 +14,52 @@ def test_probe_rows_spread_over_the_sequence_and_take_every_token_when_few():
     assert probe_indices(4, 64).tolist() == [0, 1, 2, 3]
 
 
-def test_probe_errors_match_a_per_row_float64_reference():
-    g = torch.Generator().manual_seed(0)
-    B, H, N, d, C = 2, 3, 40, 8, 24
-    q, k, v = (torch.randn(B, H, N, d, generator=g) for _ in range(3))
-    w = torch.randn(C, H * d, generator=g)
-    scale, rows, stride = d ** -0.5, 10, 4
-    got = probe_errors(q, k, v, scale, w, rows=rows, stride=stride)
-    index = probe_indices(N, rows)
-    for b in range(B):
-        for h in range(H):
-            qh, kh, vh, wh = q[b, h].double(), k[b, h].double(), v[b, h].double(), w[:, h * d:(h + 1) * d].double()
-            errors = {"mean": 0.0, "strided": 0.0}
-            energy = 0.0
+def test_a_layer_s_probe_errors_match_a_per_row_float64_reference():
+    from helpers import randomize_, ref_qkv, ref_surrogate_head
+
+    from primeify import AttentionSpec, PrimeAttention
+    from primeify.reference import ReferenceAttention, grid_positions
+    from primeify.strided import strided_keys
+
+    torch.manual_seed(0)
+    base = ReferenceAttention(32, 4, qk_norm=True, rope=True).double().eval()
+    layer = PrimeAttention(base, AttentionSpec()).double().eval()
+    randomize_(layer.surrogate, 1)
+    layer.frame_layout = (12, 2)
+    x, pos = torch.randn(2, 24, 32, dtype=torch.float64), grid_positions(2, 2, 3, 4)
+    q, k, v = ref_qkv(base, x, pos)
+    r = layer.router(q, k)[0]
+    with torch.no_grad():
+        got = layer.probe_errors(q, k, v, r, rows=10)  # (B, H, 3): mean, surrogate, strided
+    index, (kept, bias) = probe_indices(24, 10), strided_keys(24, 4, 12, 2)
+    scale, w = base.head_dim ** -0.5, base.proj.weight.double()
+    for b in range(2):
+        outputs, estimates = [], {"mean": [], "surrogate": [], "strided": []}
+        for h in range(4):
+            wh = w[:, h * 8:(h + 1) * 8]
+            surrogate = ref_surrogate_head(v[b, h], r[b, h].double(), layer.surrogate, h)
+            rows = {"exact": [], "mean": [], "surrogate": [], "strided": []}
             for i in index.tolist():
-                weights = torch.softmax(qh[i] @ kh.T * scale, dim=0)
-                exact = weights @ vh
-                kept = list(range(0, N, stride))
-                sw = torch.exp(qh[i] @ kh[kept].T * scale) * stride  # each kept key stands for `stride` keys
-                strided = (sw / sw.sum()) @ vh[kept]
-                errors["mean"] += float(((exact - vh.mean(0)) @ wh.T).square().sum()) / rows
-                errors["strided"] += float(((exact - strided) @ wh.T).square().sum()) / rows
-                energy += float((exact @ wh.T).square().sum()) / rows
-            for mode, value in errors.items():
-                assert math.isclose(float(got[mode][b, h]), value, rel_tol=1e-4), (mode, b, h)
-                assert math.isclose(float(got[f"{mode}_relative"][b, h]), value / energy, rel_tol=1e-4)
+                rows["exact"].append(torch.softmax(q[b, h, i] @ k[b, h].T * scale, 0) @ v[b, h] @ wh.T)
+                rows["mean"].append(v[b, h].mean(0) @ wh.T)
+                rows["surrogate"].append(surrogate[i] @ wh.T)
+                rows["strided"].append(torch.softmax(q[b, h, i] @ k[b, h, kept].T * scale + bias.double(), 0)
+                                       @ v[b, h, kept] @ wh.T)
+            outputs.append(torch.stack(rows["exact"]))
+            for mode in estimates:
+                estimates[mode].append(float((outputs[-1] - torch.stack(rows[mode])).square().sum()))
+        energy = float(sum(o.square().sum() for o in outputs))  # the layer's, all heads
+        for m, mode in enumerate(("mean", "surrogate", "strided")):
+            for h in range(4):
+                assert math.isclose(float(got[b, h, m]), estimates[mode][h] / energy, rel_tol=1e-4), (b, h, mode)
 
 
 def test_a_head_that_attends_uniformly_costs_nothing_on_mean_pooling():
     q = torch.zeros(1, 1, 16, 4)  # every logit 0: uniform attention, exactly the mean of V
     v = torch.randn(1, 1, 16, 4)
-    got = probe_errors(q, torch.randn(1, 1, 16, 4), v, 0.5)
-    assert_close(got["mean"], torch.zeros(1, 1), atol=1e-10, rtol=0)
+    _, _, exact = exact_rows(q, torch.randn(1, 1, 16, 4), v, 0.5, rows=8)
+    error = projected_error(exact, v.mean(dim=2, keepdim=True).expand_as(exact), torch.randn(6, 4))
+    assert_close(error, torch.zeros(1, 1), atol=1e-10, rtol=0)
 
 
 def _wrapped():

@@ -19,8 +19,7 @@ from torch import Tensor, nn
 
 from ..compare import output_errors, run_under
 from ..evaluate.table import first_sample, geometry_against
-from ..policy import EXACT, MODE_NAMES, ExactPolicy, StaticPolicy
-from ..probe import probe_errors
+from ..policy import EXACT, MODE_NAMES, PROBED, ExactPolicy, StaticPolicy
 from ..surgery import min_tokens_set_to, prime_layers, temporary_policy
 from .attention import head_statistics
 
@@ -32,7 +31,8 @@ __all__ = ["head_damage", "spearman", "format_head_damage", "DAMAGE_METRICS", "C
 
 DAMAGE_METRICS = ("output", "abs_rel", "auc_drop", "cd")  # against the model's own exact predictions
 # name -> sign: +1 where a larger value should mean a more important head
-CRITERIA = {"max_attn": 1.0, "entropy": -1.0, "router_saliency": 1.0, "probe_mean": 1.0, "probe_strided": 1.0}
+CRITERIA = {"max_attn": 1.0, "entropy": -1.0, "router_saliency": 1.0, "probe_mean": 1.0, "probe_surrogate": 1.0,
+            "probe_strided": 1.0}
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
@@ -55,7 +55,7 @@ def _ranks(t: Tensor) -> Tensor:
 
 @torch.no_grad()
 def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], modes: Sequence[str] = ("mean", "surrogate"),
-                *, rows: int = 64, stride: int = 4, point_stride: int = 4) -> dict[str, Any]:
+                *, rows: int = 64, point_stride: int = 4) -> dict[str, Any]:
     """Measured damage of each cheap mode alone at every head, and the criteria beside it.
 
     Args:
@@ -63,8 +63,7 @@ def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], m
         model: a wrapped model (a teacher, or one loaded from an artifact: its routers and surrogates are used).
         samples: calibration images, each (S, 3, H, W).
         modes: the cheap modes to measure (names of `MODE_NAMES` other than exact).
-        rows: probe rows per head for the probe criteria.
-        stride: the key stride of the probe's ``strided`` estimate.
+        rows: probe rows per head for the probe criteria (the strided estimate at the layers' ``key_stride``).
         point_stride: pixel stride of the point-cloud distance.
 
     Returns:
@@ -83,7 +82,7 @@ def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], m
         for images in samples:
             batch = images[None]
             teacher = run_under(adapter.forward, model, batch, "exact")
-            _add_criteria(criteria, _criteria(adapter, model, layers, batch, rows, stride), len(samples))
+            _add_criteria(criteria, _criteria(adapter, model, layers, batch, rows), len(samples))
             truth = first_sample(adapter.geometry(teacher.outputs, *batch.shape[-2:]))
             valid = torch.isfinite(truth["depth"]) & (truth["depth"] > 0)
             for path, layer in layers.items():
@@ -109,7 +108,7 @@ def head_damage(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], m
                                             [h["damage"][cheapest][metric] for h in heads]) for metric in DAMAGE_METRICS}
                     for name, sign in CRITERIA.items()}
     return {"heads": heads, "spearman": correlations, "measured_mode": cheapest, "samples": len(samples),
-            "views": int(samples[0].shape[0]) if samples else 0, "rows": rows, "stride": stride}
+            "views": int(samples[0].shape[0]) if samples else 0, "rows": rows}
 
 
 def _one_layer_static(adapter: Adapter, model: nn.Module, layer: PrimeAttention, batch: Tensor,
@@ -123,8 +122,8 @@ def _one_layer_static(adapter: Adapter, model: nn.Module, layer: PrimeAttention,
             layer.policy = ExactPolicy()
 
 
-def _criteria(adapter: Adapter, model: nn.Module, layers: dict[str, Any], batch: Tensor, rows: int,
-              stride: int) -> dict[tuple[str, int], dict[str, float]]:
+def _criteria(adapter: Adapter, model: nn.Module, layers: dict[str, Any], batch: Tensor,
+              rows: int) -> dict[tuple[str, int], dict[str, float]]:
     """Each head's criteria on one sample, read off its q, k, v in the exact pass."""
     out: dict[tuple[str, int], dict[str, float]] = {}
 
@@ -134,12 +133,12 @@ def _criteria(adapter: Adapter, model: nn.Module, layers: dict[str, Any], batch:
         scale = layer.spec.scale(layer.base)
         stats = head_statistics(q, k, scale)
         mean_query = (q.float().mean(dim=2, keepdim=True) @ k.float().transpose(-1, -2) * scale).softmax(-1)  # (B, H, 1, N)
-        saliency = layer.router(q, k)[1]  # (B, H)
-        probe = probe_errors(q, k, v, scale, getattr(layer.base.proj, "weight", None), rows=rows, stride=stride)
+        r, saliency = layer.router(q, k)  # (B, H, N), (B, H)
+        probe = layer.probe_errors(q, k, v, r, rows)  # (B, H, 3) in PROBED order
         for head in range(layer.num_heads):
             out[(path, head)] = {"max_attn": float(mean_query[0, head].amax()), "entropy": float(stats["entropy"][0, head]),
-                                 "router_saliency": float(saliency[0, head]), "probe_mean": float(probe["mean"][0, head]),
-                                 "probe_strided": float(probe["strided"][0, head])}
+                                 "router_saliency": float(saliency[0, head]),
+                                 **{f"probe_{mode}": float(probe[0, head, i]) for i, mode in enumerate(PROBED)}}
 
     handles = [layer.register_forward_pre_hook(lambda m, a, kw, p=path: hook(p, m, a, kw), with_kwargs=True)
                for path, layer in layers.items()]

@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from .common import adapter_for, cheap_modes, model_arguments, samples_for_args, teacher_for
+from .common import adapter_for, cheap_modes, model_arguments, samples_for_args, scene_arguments, teacher_for
 
 __all__ = ["add_parser", "run"]
 
@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     model, teacher = teacher_for(adapter, args.weights, args.artifact)
     model = wrap(model.to(args.device), args.backbone, artifact=args.artifact)  # a teacher alone: untrained routers
     samples = [s["images"].to(args.device) for s in samples_for_args(args, adapter, teacher)]
-    report = head_damage(adapter, model, samples, args.modes, rows=args.rows, stride=args.stride)
+    report = head_damage(adapter, model, samples, args.modes, rows=args.rows)
     report["model"] = teacher["description"] + (f", routers of {args.artifact}" if args.artifact else ", untrained routers")
     if args.plot:
         from ..plots import plot_head_damage
@@ -38,16 +38,10 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     model_arguments(analyze, backbones, "local checkpoint or teacher folder (default: the artifact's teacher, else the "
                     "shipped trained teacher)")
     analyze.add_argument("--artifact", help="artifact folder: its routers and surrogates (default: the teacher alone)")
-    analyze.add_argument("--data", help="image folders to measure on (default: held-out synthetic scenes)")
-    analyze.add_argument("--samples", type=int, default=4)
-    analyze.add_argument("--views", type=int, default=8)
-    analyze.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's)")
-    analyze.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's)")
-    analyze.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
+    scene_arguments(analyze, "measure", samples=4)
     analyze.add_argument("--modes", type=cheap_modes, default=("mean", "surrogate"), help="cheap modes to measure, "
                          "comma-separated; the first one is what the Spearman correlations are taken against")
     analyze.add_argument("--rows", type=int, default=64, help="probe rows per head of the probe criteria")
-    analyze.add_argument("--stride", type=int, default=4, help="key stride of the probe's strided estimate")
     analyze.add_argument("--device", default="cpu")
     analyze.add_argument("--plot", metavar="PNG", help="write a layer x head map of the measured damage")
     analyze.add_argument("--json", action="store_true")

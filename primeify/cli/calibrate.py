@@ -8,7 +8,16 @@ import sys
 from typing import Any
 
 from ..errors import InputError
-from .common import UsageError, adapter_for, cheap_modes, ints, model_arguments, samples_for_args, teacher_for
+from .common import (
+    UsageError,
+    adapter_for,
+    cheap_modes,
+    ints,
+    model_arguments,
+    samples_for_args,
+    scene_arguments,
+    teacher_for,
+)
 
 __all__ = ["add_parser", "run"]
 
@@ -119,13 +128,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     calibrate.add_argument("--target", action="append", metavar="KEY=VALUE",
                            help="exact=0.08 (exact-head share at most), auc_drop=0.01 (pose AUC@30 against the teacher "
                            "at least 1 - value), abs_rel=0.02 (depth AbsRel against the teacher at most); repeatable")
-    calibrate.add_argument("--data", help="image folders to calibrate on (default: held-out synthetic scenes)")
-    calibrate.add_argument("--samples", type=int, default=8)
-    calibrate.add_argument("--views", type=int, default=8)
-    calibrate.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's)")
-    calibrate.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    scene_arguments(calibrate, "calibrate", samples=8)
     calibrate.add_argument("--mean-fraction", type=float, default=0.5, help="share of heads mean-pooled at each point")
-    calibrate.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
     calibrate.add_argument("--device", default="cpu")
     calibrate.add_argument("--static", action="store_true",
                            help="then freeze each head to the mode the routed policy gives it (a static plan: no routing "

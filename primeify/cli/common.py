@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from ..data import SizedDataset
 
 __all__ = ["UsageError", "floats", "ints", "positive_int", "merge_arguments", "cheap_modes", "min_tokens_arg", "adapter_for",
-           "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "run_arguments"]
+           "teacher_for", "samples_for_args", "with_matching_truth", "model_arguments", "scene_arguments", "run_arguments"]
 
 
 class UsageError(InputError):
@@ -137,6 +137,16 @@ def model_arguments(parser: argparse.ArgumentParser, backbones: list[str], weigh
     parser.add_argument("--weights", help=weights_help)
     parser.add_argument("--preset", choices=GLOBAL_PRESETS, metavar="NAME",
                         help=f"Depth Anything 3 preset of a --weights file without config.json: {', '.join(GLOBAL_PRESETS)}")
+
+
+def scene_arguments(parser: argparse.ArgumentParser, what: str, samples: int, views: int = 8) -> None:
+    """--data, --samples, --views, --height, --width and --seed: the scenes a command ``what``s on."""
+    parser.add_argument("--data", help=f"image folders to {what} on (default: held-out synthetic scenes)")
+    parser.add_argument("--samples", type=int, default=samples)
+    parser.add_argument("--views", type=int, default=views)
+    parser.add_argument("--height", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    parser.add_argument("--width", type=int, help="synthetic scenes only (default: the trained teacher's)")
+    parser.add_argument("--seed", type=int, default=4321, help="of the synthetic scenes")
 
 
 def run_arguments(parser: argparse.ArgumentParser, result: str, printed: str, overrides: str) -> None:
