@@ -1,9 +1,10 @@
 """`PrimeAttention`: one global-attention module, replaced by routed mixture-of-heads attention.
 
-Per layer: q, k, v once (through the backbone's spec) -> router saliencies -> a mode per
-(sample, head) from the policy -> each mode batched over all of its pairs (one SDPA call for
-every exact head, one batched surrogate, one reduction for the mean heads) -> heads merged in
-their original order -> the original output projection.
+Per layer: q, k, v once (through the backbone's spec) -> router saliencies (and, under the ``probe``
+policy, each cheap mode's error estimated at a few exact rows) -> a mode per (sample, head) from the
+policy -> each mode batched over all of its pairs (one SDPA call for every exact head, one over the
+kept keys for every strided head, one batched surrogate, one reduction for the mean heads) -> heads
+merged in their original order -> the original output projection.
 
 The original module is kept, untouched, as ``base``: the ``exact`` policy (and any input shorter
 than ``min_tokens``) calls it, so its output is the original's whatever the spec models, and

@@ -17,7 +17,7 @@ from primeify.surgery import prime_layers
 from primeify.teachers import pretrained, read_card, shipped_teacher_dir
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.py"))
-ROW = re.compile(r"^(\S+)\s+(\w+)\s+(\d+)\s+(\d+)\s+(\d+)\s+[\d.]+%$")  # a routing report's layer row
+ROW = re.compile(r"^(\S+)\s+(\w+)\s+(\d+)\s+(\d+)\s+(\d+)\s+0\s+[\d.]+%$")  # a layer row (no strided heads)
 TARGET = re.compile(r"^(\S+)\s+(\w+)\s+(\d+)\s+(\d+)\s+([\d,]+)$")  # an inspection's target row
 
 
@@ -30,7 +30,8 @@ def routing_rows(out: str) -> dict[str, tuple[int, int, int]]:
         elif (row := ROW.match(line)) is not None:
             rows[row[1]] = (int(row[3]), int(row[4]), int(row[5]))
         elif line.startswith("total"):
-            mean, surrogate, exact = map(int, line.split()[1:4])
+            mean, surrogate, exact, strided = map(int, line.split()[1:5])
+            assert strided == 0, line  # the examples' policies never choose the strided mode
             rows["total"] = (mean, surrogate, exact)
     assert rows, f"no routing report in the output:\n{out}"
     return rows

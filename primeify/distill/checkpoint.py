@@ -126,21 +126,25 @@ def save_checkpoint(folder: str | Path, step: int, *, weights: dict[str, Tensor]
     for stale in folder.glob(".checkpoint-*.tmp"):  # left behind by a write that was killed
         shutil.rmtree(stale, ignore_errors=True)
     tmp.mkdir(parents=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, tmp / "weights.safetensors")
-    opt_tensors, opt_meta = _optimizer_to_files(optimizer)
-    save_file(opt_tensors, tmp / "optimizer.safetensors")
-    (tmp / "optimizer.json").write_text(json.dumps(opt_meta))
-    for rank, state in rng.items():
-        save_file({k: v.contiguous() for k, v in state.items()}, tmp / f"rng-{rank}.safetensors")
-    (tmp / "trainer_state.json").write_text(json.dumps(trainer_state, indent=2))
-    mode = default_mode()
-    for f in tmp.iterdir():  # on disk before the rename makes the checkpoint visible; not safetensors' 0o600
-        os.chmod(f, mode)
-        with open(f, "rb") as handle:
-            os.fsync(handle.fileno())
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    try:
+        save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, tmp / "weights.safetensors")
+        opt_tensors, opt_meta = _optimizer_to_files(optimizer)
+        save_file(opt_tensors, tmp / "optimizer.safetensors")
+        (tmp / "optimizer.json").write_text(json.dumps(opt_meta))
+        for rank, state in rng.items():
+            save_file({k: v.contiguous() for k, v in state.items()}, tmp / f"rng-{rank}.safetensors")
+        (tmp / "trainer_state.json").write_text(json.dumps(trainer_state, indent=2))
+        mode = default_mode()
+        for f in tmp.iterdir():  # on disk before the rename makes the checkpoint visible; not safetensors' 0o600
+            os.chmod(f, mode)
+            with open(f, "rb") as handle:
+                os.fsync(handle.fileno())
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:  # Ctrl-C or a full disk half way: no partial checkpoint is left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     for old in list_checkpoints(folder)[:-keep]:
         shutil.rmtree(old)
     return final

@@ -30,9 +30,11 @@ def assert_same_weights(a, b, atol=1e-6):
 @pytest.mark.parametrize("workers", ["0", "2"])
 def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path, workers):
     reference = run(tmp_path / "uninterrupted", "--steps", "8")  # read on the training thread
-    out = tmp_path / "killed"
+    out, temp = tmp_path / "killed", tmp_path / "killed-temp"
+    temp.mkdir()  # a killed process cannot remove the temp folder (pymp-*) its loader workers made: keep it here
     proc = subprocess.Popen([sys.executable, str(SCRIPT), str(out), "--steps", "8", "--step-delay", "0.2",
-                             "--workers", workers], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--workers", workers], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "TMPDIR": str(temp)})
     deadline = time.time() + 300
     while not (out / "checkpoint-4" / "trainer_state.json").exists():
         assert proc.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
