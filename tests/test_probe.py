@@ -14,6 +14,7 @@ def test_probe_rows_spread_over_the_sequence_and_take_every_token_when_few():
     assert probe_indices(4, 64).tolist() == [0, 1, 2, 3]
 
 
+@torch.no_grad()
 def test_a_layer_s_probe_errors_match_a_per_row_float64_reference():
     from helpers import randomize_, ref_qkv, ref_surrogate_head
 
@@ -29,8 +30,7 @@ def test_a_layer_s_probe_errors_match_a_per_row_float64_reference():
     x, pos = torch.randn(2, 24, 32, dtype=torch.float64), grid_positions(2, 2, 3, 4)
     q, k, v = ref_qkv(base, x, pos)
     r = layer.router(q, k)[0]
-    with torch.no_grad():
-        got = layer.probe_errors(q, k, v, r, rows=10)  # (B, H, 3): mean, surrogate, strided
+    got = layer.probe_errors(q, k, v, r, rows=10)  # (B, H, 3): mean, surrogate, strided
     index, (kept, bias) = probe_indices(24, 10), strided_keys(24, 4, 12, 2)
     scale, w = base.head_dim ** -0.5, base.proj.weight.double()
     for b in range(2):
