@@ -8,7 +8,7 @@ surgery:
   router_hidden: 64
   surrogate_hidden: 64
   dropout: 0.1
-  min_tokens: 1024  # below this a routed layer runs exact (the crossover `primeify bench layer --tokens 256,512,1024,2048` prints)
+  min_tokens: auto  # below the crossover a routed layer runs exact: measured on the device that runs the artifact
   saliency: relative
 data:
   source: folder

@@ -109,3 +109,11 @@ def test_data_workers_is_auto_or_a_bounded_count_and_may_change_on_resume():
         with pytest.raises(RecipeError, match=f"data.workers: .*{error}"):
             load_recipe("vggt", [f"data.workers={bad}"])
     assert changed_keys(load_recipe("vggt"), load_recipe("vggt", ["data.workers=2"])) == []  # trains the same
+
+
+def test_min_tokens_is_measured_by_default_and_takes_a_count_or_auto():
+    assert all(load_recipe(name, backbone=name)["surgery"]["min_tokens"] == "auto" for name in ("vggt", "pi3", "da3"))
+    assert load_recipe("vggt", ["surgery.min_tokens=512"], backbone="vggt")["surgery"]["min_tokens"] == 512
+    for bad, message in (("autp", "'autp' is not allowed; allowed: 'auto' or a number"), ("-1", "below the minimum 0")):
+        with pytest.raises(RecipeError, match=message):
+            load_recipe("vggt", [f"surgery.min_tokens={bad}"], backbone="vggt")
