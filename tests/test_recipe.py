@@ -7,9 +7,9 @@ BACKBONES = ["vggt", "vggt-omega", "pi3", "da3", "generic"]
 
 
 def test_every_shipped_recipe_validates():
-    assert {"demo", "vggt", "vggt-omega", "pi3", "da3"} <= set(list_recipes())
+    assert {"demo", "paper", "vggt", "vggt-omega", "pi3", "da3"} <= set(list_recipes())
     for name in list_recipes():
-        recipe = load_recipe(name, backbone="vggt" if name == "demo" else None, backbones=BACKBONES)
+        recipe = load_recipe(name, backbone="vggt" if name in ("demo", "paper") else None, backbones=BACKBONES)
         assert recipe["version"] == 1 and recipe["distill"]["stage1"]["lr"] > 0
 
 
@@ -117,3 +117,16 @@ def test_min_tokens_is_measured_by_default_and_takes_a_count_or_auto():
     for bad, message in (("autp", "'autp' is not allowed; allowed: 'auto' or a number"), ("-1", "below the minimum 0")):
         with pytest.raises(RecipeError, match=message):
             load_recipe("vggt", [f"surgery.min_tokens={bad}"], backbone="vggt")
+
+
+def test_the_paper_recipe_is_the_paper_s_method_for_any_backbone():
+    from primeify.config import PrimeConfig
+
+    for backbone in ("vggt", "pi3"):
+        recipe = load_recipe("paper", backbone=backbone)
+        surgery, export = recipe["surgery"], recipe["export"]
+        assert recipe["backbone"] == backbone and surgery["saliency"] == "absolute" and surgery["min_tokens"] == 0
+        assert (export["thresholds"], export["tau_low"], export["tau_high"]) == ("fixed", PrimeConfig.tau_low,
+                                                                               PrimeConfig.tau_high) == ("fixed", 0.01, 0.2)
+        assert recipe["distill"]["stage2"]["mix"] == "surrogate_exact" and not recipe["distill"]["stage2"]["train_routers"]
+        assert recipe["distill"]["stage1"]["epochs"] == 10 and recipe["distill"]["seed"] == 67
