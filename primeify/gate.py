@@ -72,10 +72,11 @@ class AutoGate:
         key = device_key(device, dtype, dim, heads, self.fractions[2])
         if key not in self.values:
             stored = self._read().get(key)
-            if stored is not None:
-                self.values[key] = int(stored["min_tokens"])
-            else:
-                self.values[key], record = self._measure(layer, device, dtype)
+            if isinstance(stored, dict) and isinstance(stored.get("min_tokens"), int):
+                self.values[key] = stored["min_tokens"]
+            else:  # not measured here yet (or a damaged entry): measure, without touching the caller's RNG
+                with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                    self.values[key], record = self._measure(layer, device, dtype)
                 self._write(key, record)
         return self.values[key]
 

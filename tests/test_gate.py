@@ -82,3 +82,17 @@ def test_an_artifact_keeps_auto_and_its_measurements(tmp_path, monkeypatch):
     with torch.no_grad():
         model(torch.randn(1, 2, 603, 32))
     assert (tmp_path / "a" / CACHE_NAME).is_file() and len(calls) == 4  # kept beside the artifact's weights
+
+
+def test_measuring_leaves_the_callers_random_state_alone_and_a_damaged_cache_is_measured_again(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr("primeify.bench.layer.bench_layer", lambda tokens, **kw: (torch.manual_seed(0),
+                                                                                   fake_bench(calls)(tokens, **kw))[1])
+    (tmp_path / CACHE_NAME).write_text('{"cpu: somewhere": {"rows": []}, "broken": 3}')
+    layer = next(iter(primeify.prime_layers(wrapped("auto")).values()))
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    assert AutoGate(tmp_path / CACHE_NAME).min_tokens(layer, torch.device("cpu"), torch.float32) == 1024
+    assert torch.equal(torch.random.get_rng_state(), before) and calls
+    stored = json.loads((tmp_path / CACHE_NAME).read_text())
+    assert {"cpu: somewhere", "broken"} < set(stored)  # other entries are kept as they were
