@@ -128,7 +128,7 @@ class Artifact:
             raise ArtifactError(f"{self.path} targets do not match the model: in the artifact only {missing[:5]}, "
                                 f"in the model only {extra[:5]}")
         mine = _built(self.config)
-        other = next((_built(layer.config) for layer in layers.values() if _built(layer.config) != mine), None)
+        other = next((built for built in map(_built, (layer.config for layer in layers.values())) if built != mine), None)
         if other is not None:
             changed = {k: (mine[k], other[k]) for k in mine if mine[k] != other[k]}
             raise ArtifactError(f"{self.path} was made with other surgery settings than the model's layers were built with "

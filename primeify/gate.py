@@ -76,14 +76,14 @@ class AutoGate:
                 self.values[key] = stored["min_tokens"]
             else:  # not measured here yet (or a damaged entry): measure, without touching the caller's RNG
                 with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-                    self.values[key], record = self._measure(layer, device, dtype)
+                    self.values[key], record = self._measure(layer, dim, heads, device, dtype)
                 self._write(key, record)
         return self.values[key]
 
-    def _measure(self, layer: PrimeAttention, device: torch.device, dtype: torch.dtype) -> tuple[int, dict[str, Any]]:
+    def _measure(self, layer: PrimeAttention, dim: int, heads: int, device: torch.device,
+                 dtype: torch.dtype) -> tuple[int, dict[str, Any]]:
         from .bench.layer import bench_layer
 
-        dim, heads = layer.num_heads * layer.router.head_dim, layer.num_heads
         qk_norm = getattr(layer.base, "q_norm", None) is not None
         rope = getattr(layer.base, "rope", None) is not None
         rows: list[dict[str, Any]] = []
