@@ -9,6 +9,7 @@ from torch import nn
 from primeify.errors import BackboneMismatchError, InputError
 
 from .base import Adapter, SurgeryAdapter, no_builtin_model, resolve_targets
+from .common import WrongBackboneError
 from .da3 import DA3Adapter
 from .generic import GenericAdapter
 from .pi3 import Pi3Adapter
@@ -98,8 +99,21 @@ def find_targets(model: nn.Module, backbone: str | SurgeryAdapter | None, target
         adapter = backbone
     else:
         adapter = get_adapter(backbone) if backbone is not None else detect_adapter(model)
-    adapter.check_model(model)
+    try:
+        adapter.check_model(model)
+    except WrongBackboneError as exc:
+        lookalike = _lookalike(model, adapter.name)
+        if lookalike is None:
+            raise
+        raise exc.with_hint(f"it looks like a {lookalike} model: use backbone={lookalike!r}, or backbone=None to "
+                            "detect it") from None
     paths = resolve_targets(model, targets) if targets else list(default) or adapter.targets(model)
     if not paths:
         raise ValueError(f"the {adapter.name} adapter found no target in {type(model).__name__}")
     return adapter, paths
+
+
+def _lookalike(model: nn.Module, named: str) -> str | None:
+    """The first other backbone, generic aside, that ``model`` is: what a model of the wrong backbone's name says."""
+    return next((name for name, adapter in _ADAPTERS.items() if name not in (named, "generic") and adapter.detect(model)),
+                None)

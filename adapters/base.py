@@ -29,6 +29,8 @@ from primeify.errors import (
 )
 from primeify.spec import AttentionSpec
 
+from .common import mismatch_error
+
 __all__ = ["Adapter", "resolve_targets", "read_state_dict", "load_weights", "import_upstream", "upstream_or_twin"]
 
 
@@ -62,8 +64,6 @@ class SurgeryAdapter:
         of this backbone, saying what was expected (``expected``) and what was found. Adapters add their own
         checks (e.g. weights that were never loaded) after calling this."""
         if not self.detect(model):
-            from .common import mismatch_error  # common builds on this module
-
             raise mismatch_error(self, model, self.expected)
 
 

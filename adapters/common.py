@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from torch import Tensor, nn
 
 from primeify.errors import BackboneMismatchError
 
-from .base import SurgeryAdapter
+if TYPE_CHECKING:  # base raises `mismatch_error`: at run time this module does not import it
+    from .base import SurgeryAdapter
 
-__all__ = ["find_submodules", "join_path", "describe_model", "mismatch_error", "flatten_outputs", "drop_disabled_heads"]
+__all__ = ["find_submodules", "join_path", "describe_model", "WrongBackboneError", "mismatch_error", "flatten_outputs",
+           "drop_disabled_heads"]
+
+_GENERIC_HINT = "for another model use backbone='generic' with config={'targets': [...module paths or re: patterns...]}"
 
 
 def find_submodules(model: nn.Module, predicate: Callable[[nn.Module], bool]) -> list[tuple[str, nn.Module]]:
@@ -31,26 +35,35 @@ def describe_model(model: nn.Module, limit: int = 8) -> str:
     return f"{type(model).__name__} with top-level children [{shown or 'none'}]"
 
 
-def mismatch_error(adapter: SurgeryAdapter, model: nn.Module, expected: str) -> BackboneMismatchError:
-    """The error for a model that is not of ``adapter``'s backbone: what was expected, what was found, what to do.
+class WrongBackboneError(BackboneMismatchError):
+    """A model that is not of the backbone that was named (`mismatch_error`). Its hint says how to wrap any model; the
+    registry, which alone knows the other backbones, raises it again naming the one the model is (`with_hint`)."""
+
+    finding: str = ""  # the message without its hint
+
+    def with_hint(self, hint: str) -> WrongBackboneError:
+        """The same finding followed by ``hint``."""
+        return _wrong_backbone(self.finding, hint)
+
+
+def _wrong_backbone(finding: str, hint: str) -> WrongBackboneError:
+    # `finding` as an attribute, not a constructor argument: an exception pickles (across processes) by its args
+    error = WrongBackboneError(f"{finding}; {hint}")
+    error.finding = finding
+    return error
+
+
+def mismatch_error(adapter: SurgeryAdapter, model: nn.Module, expected: str) -> WrongBackboneError:
+    """The error for a model that is not of ``adapter``'s backbone: what was expected, what was found, what to do
+    (wrap it as ``generic``; `find_targets` names the backbone it is instead, when it is a known one).
 
     Args:
         adapter: the adapter that was named.
         model: the model it was given.
         expected: what the adapter looks for in the module tree, in words.
     """
-    # The registry imports this module: resolve it at call time.
-    from . import get_adapter, list_backbones
-
-    others = [name for name in list_backbones()
-              if name not in (adapter.name, "generic") and get_adapter(name).detect(model)]
-    if others:
-        hint = f"it looks like a {others[0]} model: use backbone={others[0]!r}, or backbone=None to detect it"
-    else:
-        hint = "for another model use backbone='generic' with config={'targets': [...module paths or re: patterns...]}"
-    return BackboneMismatchError(
-        f"backbone {adapter.name!r} was named, but the model is {describe_model(model)} and holds no {expected}; {hint}"
-    )
+    finding = f"backbone {adapter.name!r} was named, but the model is {describe_model(model)} and holds no {expected}"
+    return _wrong_backbone(finding, _GENERIC_HINT)
 
 
 def flatten_outputs(outputs: Mapping[str, Any]) -> dict[str, Tensor]:

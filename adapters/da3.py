@@ -30,6 +30,7 @@ from torch import Tensor, nn
 
 from primeify.data.preprocess import resize
 from primeify.errors import BackboneMismatchError, InputError, MissingPackageError, WeightsError
+from primeify.geometry import points_from_depth
 from primeify.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict
@@ -136,8 +137,6 @@ class DA3Adapter(Adapter):
 
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
         """DA3 predicts depth and world-to-camera cameras; points are unprojected from them."""
-        from primeify.evaluate.geometry import points_from_depth
-
         depth, extrinsics = outputs["depth"], outputs["extrinsics"]
         return {"depth": depth, "extrinsics": extrinsics,
                 "points": points_from_depth(depth, outputs["intrinsics"], extrinsics)}

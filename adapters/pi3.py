@@ -25,6 +25,7 @@ from typing import Any, cast
 
 from torch import Tensor, nn
 
+from primeify.geometry import c2w_to_w2c
 from primeify.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
@@ -109,8 +110,6 @@ class Pi3Adapter(Adapter):
 
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
         """Pi3's camera_poses are camera-to-world; its local points are camera-frame, so z is depth."""
-        from primeify.evaluate import c2w_to_w2c
-
         extrinsics = c2w_to_w2c(outputs["camera_poses"])[..., :3, :]
         return {"depth": outputs["local_points"][..., 2], "extrinsics": extrinsics, "points": outputs["points"]}
 

@@ -18,6 +18,7 @@ from typing import Any, cast
 from torch import Tensor, nn
 
 from primeify.data.preprocess import center_crop, resize
+from primeify.geometry import points_from_depth, pose_encoding_to_extri_intri
 from primeify.spec import AttentionSpec
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
@@ -78,14 +79,10 @@ class VGGTAdapter(Adapter):
             return self.forward(model, images)
 
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
-        from primeify.evaluate import pose_encoding_to_extri_intri
-
         extrinsics, intrinsics = pose_encoding_to_extri_intri(outputs["pose_enc"], (height, width))
         depth = outputs["depth"][..., 0]
         points = outputs.get("world_points")
         if points is None:  # camera-and-depth only (the point head dropped, as MapAnything's VGGT): unproject
-            from primeify.evaluate.geometry import points_from_depth
-
             points = points_from_depth(depth, intrinsics, extrinsics)
         return {"depth": depth, "extrinsics": extrinsics, "points": points}
 

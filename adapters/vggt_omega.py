@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from primeify.data.preprocess import center_crop, resize
 from primeify.errors import UninitializedWeightsError
+from primeify.geometry import points_from_depth, pose_encoding_to_extri_intri
 from primeify.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
@@ -126,9 +127,6 @@ class VGGTOmegaAdapter(Adapter):
 
     def geometry(self, outputs: dict[str, Tensor], height: int, width: int) -> dict[str, Tensor]:
         """VGGT-Omega predicts no point map: points are unprojected from depth and cameras."""
-        from primeify.evaluate import pose_encoding_to_extri_intri
-        from primeify.evaluate.geometry import points_from_depth
-
         extrinsics, intrinsics = pose_encoding_to_extri_intri(outputs["pose_enc"], (height, width))
         depth = outputs["depth"][..., 0]
         return {"depth": depth, "extrinsics": extrinsics, "points": points_from_depth(depth, intrinsics, extrinsics)}

@@ -69,6 +69,27 @@ def randomize_(module: nn.Module, seed: int = 0, std: float = 0.3) -> nn.Module:
     return module
 
 
+def rot_axis_angle(axis, deg: float) -> Tensor:
+    """Rodrigues' formula, float64."""
+    k = torch.tensor(axis, dtype=torch.float64)
+    k = k / k.norm()
+    kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=torch.float64)
+    a = math.radians(deg)
+    return torch.eye(3, dtype=torch.float64) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def random_rotations(n: int, gen: torch.Generator) -> Tensor:
+    """``n`` random rotations (n, 3, 3), float64."""
+    q, r = torch.linalg.qr(torch.randn(n, 3, 3, generator=gen, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
+    return q * torch.linalg.det(q)[:, None, None]  # det +1
+
+
+def random_w2c(n: int, gen: torch.Generator) -> Tensor:
+    """``n`` random rigid world-to-camera extrinsics (n, 3, 4), float64."""
+    return torch.cat([random_rotations(n, gen), torch.randn(n, 3, 1, generator=gen, dtype=torch.float64)], -1)
+
+
 class Block(nn.Module):
     """Pre-norm transformer block around one attention module."""
 

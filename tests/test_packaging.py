@@ -1,9 +1,16 @@
-"""A plain `pip install .` must carry every subpackage, the adapters, the recipes and the trained teachers."""
+"""A plain `pip install .` must carry every subpackage, the adapters, the recipes and the trained teachers, and
+primeify's version is the one its metadata states."""
 
+import importlib.metadata
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
+
+import pytest
+
+import primeify
+from primeify.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,3 +28,19 @@ def test_wheel_holds_every_package_and_recipe(tmp_path):
     expected |= shipped
     assert expected - set(names) == set()
     assert not any(n.startswith("adapters/") for n in names)  # never a top-level `adapters` module
+
+
+def test_version_is_read_from_the_installed_metadata(capsys):
+    assert primeify.__version__ == importlib.metadata.version("primeify")
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out == f"primeify {primeify.__version__}\n"
+
+
+def test_version_of_a_source_tree_never_installed_says_so():
+    script = ("import importlib.metadata as m\n"
+              "def missing(name): raise m.PackageNotFoundError(name)\n"
+              "m.version = missing\n"
+              "import primeify; print(primeify.__version__)")
+    out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True, timeout=300).stdout
+    assert out == "0+unknown\n"

@@ -1,5 +1,14 @@
 """Evaluation metrics for multi-view reconstruction: camera pose, depth, point cloud, token fidelity."""
 
+# The pose conversions live in primeify.geometry, which the adapters build on too; part of this package's API.
+from ..geometry import (
+    c2w_to_w2c,
+    extri_intri_to_pose_encoding,
+    mat_to_quat,
+    pose_encoding_to_extri_intri,
+    quat_to_mat,
+    to_homogeneous,
+)
 from .metrics import (
     depth_metrics,
     median_scale,
@@ -12,14 +21,6 @@ from .metrics import (
     token_fidelity,
     umeyama,
     voxel_downsample,
-)
-from .poses import (
-    c2w_to_w2c,
-    extri_intri_to_pose_encoding,
-    mat_to_quat,
-    pose_encoding_to_extri_intri,
-    quat_to_mat,
-    to_homogeneous,
 )
 
 __all__ = [

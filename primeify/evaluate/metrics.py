@@ -1,7 +1,7 @@
 """Reconstruction metrics of the VGGT-Prime evaluation: camera pose, depth, point cloud, token fidelity.
 
 Poses are world-to-camera OpenCV extrinsics (convert backbone outputs with
-:mod:`primeify.evaluate.poses`) scored over all frame pairs; depth is median-scale aligned; point
+:mod:`primeify.geometry`) scored over all frame pairs; depth is median-scale aligned; point
 clouds are Umeyama aligned on pixel correspondences and scored by exact nearest neighbours.
 Everything is vectorised; precision-sensitive steps run in float64.
 """

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..evaluate.poses import extri_intri_to_pose_encoding, quat_to_mat, to_homogeneous
+from ..geometry import extri_intri_to_pose_encoding, quat_to_mat, to_homogeneous
 
 __all__ = ["normalise_scene", "conf_regression", "vggt_loss", "pi3_loss"]
 

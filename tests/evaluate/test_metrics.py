@@ -7,46 +7,22 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import random_rotations, random_w2c, rot_axis_angle
 
 from primeify.evaluate import (
-    c2w_to_w2c,
     depth_metrics,
-    extri_intri_to_pose_encoding,
-    mat_to_quat,
     median_scale,
     nearest_neighbor,
     nn_chunk_sizes,
     pointcloud_metrics,
     pose_auc,
-    pose_encoding_to_extri_intri,
     pose_metrics,
-    quat_to_mat,
     relative_pose_errors,
     to_homogeneous,
     token_fidelity,
     umeyama,
     voxel_downsample,
 )
-
-
-def rot_axis_angle(axis, deg: float) -> torch.Tensor:
-    """Rodrigues' formula, float64."""
-    k = torch.tensor(axis, dtype=torch.float64)
-    k = k / k.norm()
-    kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=torch.float64)
-    a = math.radians(deg)
-    return torch.eye(3, dtype=torch.float64) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
-
-
-def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
-    q, r = torch.linalg.qr(torch.randn(n, 3, 3, generator=gen, dtype=torch.float64))
-    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
-    return q * torch.linalg.det(q)[:, None, None]  # det +1
-
-
-def random_w2c(n: int, gen: torch.Generator) -> torch.Tensor:
-    return torch.cat([random_rotations(n, gen), torch.randn(n, 3, 1, generator=gen, dtype=torch.float64)], -1)
-
 
 # ---------------------------------------------------------------- poses
 
@@ -115,57 +91,6 @@ def test_auc_hand_computed_and_matches_vggt_histogram():
     rot, trans = torch.rand(1000, generator=gen) * 45, torch.rand(1000, generator=gen) * 45
     hist, _ = np.histogram(np.maximum(rot.numpy(), trans.numpy()), bins=np.arange(31))
     assert pose_auc(rot, trans).item() == pytest.approx(np.mean(np.cumsum(hist / 1000)), abs=1e-12)
-
-
-# ---------------------------------------------------------------- pose conversions
-
-
-def test_quaternion_order_is_xyzw():
-    s = math.sqrt(0.5)
-    rot = quat_to_mat(torch.tensor([0.0, 0.0, s, s], dtype=torch.float64))  # 90 degrees about z
-    torch.testing.assert_close(rot, rot_axis_angle([0, 0, 1], 90.0))
-
-
-def test_quaternion_round_trips_including_half_turns():
-    gen = torch.Generator().manual_seed(5)
-    half_turns = torch.stack([rot_axis_angle(axis, 180.0) for axis in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0])])
-    rots = torch.cat([random_rotations(200, gen), half_turns])
-    torch.testing.assert_close(quat_to_mat(mat_to_quat(rots)), rots)
-    quats = torch.randn(200, 4, generator=gen, dtype=torch.float64)
-    quats = quats / quats.norm(dim=-1, keepdim=True)
-    quats = torch.where(quats[:, 3:] < 0, -quats, quats)
-    torch.testing.assert_close(mat_to_quat(quat_to_mat(quats)), quats)
-
-
-def test_pose_encoding_round_trip_and_focal_convention():
-    gen = torch.Generator().manual_seed(6)
-    height, width = 240, 320
-    extrinsics = random_w2c(2 * 3, gen).reshape(2, 3, 3, 4)  # (B, S, 3, 4)
-    intrinsics = torch.zeros(2, 3, 3, 3, dtype=torch.float64)
-    intrinsics[..., 0, 0] = 200 + 100 * torch.rand(2, 3, generator=gen, dtype=torch.float64)
-    intrinsics[..., 1, 1] = 200 + 100 * torch.rand(2, 3, generator=gen, dtype=torch.float64)
-    intrinsics[..., 0, 2], intrinsics[..., 1, 2], intrinsics[..., 2, 2] = width / 2, height / 2, 1
-    encoding = extri_intri_to_pose_encoding(extrinsics, intrinsics, (height, width))
-    assert encoding.shape == (2, 3, 9)
-    ext_back, int_back = pose_encoding_to_extri_intri(encoding, (height, width))
-    torch.testing.assert_close(ext_back, extrinsics)
-    torch.testing.assert_close(int_back, intrinsics)
-    # fov_w = 90 degrees on a 100-pixel-wide image: fx = 50 / tan(45) = 50
-    enc = torch.tensor([0, 0, 0, 0, 0, 0, 1, math.radians(60), math.radians(90)], dtype=torch.float64)
-    _, k = pose_encoding_to_extri_intri(enc, (80, 100))
-    assert k[0, 0].item() == pytest.approx(50.0) and k[1, 1].item() == pytest.approx(40 / math.tan(math.radians(30)))
-    assert (k[0, 2].item(), k[1, 2].item()) == (50.0, 40.0)
-
-
-def test_c2w_to_w2c_inverts_pi3_poses():
-    gen = torch.Generator().manual_seed(7)
-    c2w = to_homogeneous(random_w2c(4, gen))  # any rigid transforms serve as camera-to-world
-    w2c = c2w_to_w2c(c2w)
-    assert w2c.shape == (4, 3, 4)
-    torch.testing.assert_close(to_homogeneous(w2c) @ c2w, torch.eye(4, dtype=torch.float64).expand(4, 4, 4))
-    centre = c2w[:, :3, 3]  # the camera centre lands at the camera-frame origin
-    centre_in_camera = (w2c[:, :, :3] @ centre[..., None]).squeeze(-1) + w2c[:, :, 3]
-    torch.testing.assert_close(centre_in_camera, torch.zeros(4, 3, dtype=torch.float64))
 
 
 # ---------------------------------------------------------------- depth

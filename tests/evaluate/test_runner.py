@@ -4,22 +4,13 @@ import json
 
 import pytest
 import torch
-from torch.testing import assert_close
 
 import primeify
 from primeify.adapters import get_adapter
 from primeify.cli import main
 from primeify.data.synthetic import SyntheticScenes
-from primeify.evaluate.geometry import points_from_depth
 from primeify.evaluate.runner import evaluate
 from primeify.teachers.source import resolve_teacher
-
-
-def test_points_from_depth_reproduces_the_rendered_world_points():
-    scene = SyntheticScenes(1, 3, 24, 32, seed=3)[0]
-    points = points_from_depth(scene["depth"], scene["intrinsics"], scene["extrinsics"])
-    valid = scene["valid"]
-    assert_close(points[valid], scene["world_points"][valid], atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("backbone", ["vggt", "vggt-omega", "pi3", "da3"])

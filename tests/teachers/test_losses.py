@@ -7,7 +7,7 @@ import torch
 from torch.testing import assert_close
 
 from primeify.data.synthetic import SyntheticScenes
-from primeify.evaluate.poses import (
+from primeify.geometry import (
     extri_intri_to_pose_encoding,
     mat_to_quat,
     pose_encoding_to_extri_intri,

@@ -1,14 +1,17 @@
-"""Camera pose conversions from each backbone's own output to one evaluation convention.
+"""Camera geometry in one convention, for the adapters, the evaluation and the teachers' losses: pose
+conversions from each backbone's own output, and world points from depth and cameras.
 
-The evaluation convention is VGGT's: world-to-camera extrinsics ``E = [R | t]`` (``x_cam = R x_world
-+ t``) in OpenCV axes (x right, y down, z forward), shape ``(..., 3, 4)``, and pinhole intrinsics
-``K`` of shape ``(..., 3, 3)`` in pixels. Quaternions are scalar-last ``(x, y, z, w)``, the order
-VGGT's ``quat_to_mat`` reads.
+The convention is VGGT's: world-to-camera extrinsics ``E = [R | t]`` (``x_cam = R x_world + t``) in
+OpenCV axes (x right, y down, z forward), shape ``(..., 3, 4)``, and pinhole intrinsics ``K`` of shape
+``(..., 3, 3)`` in pixels. Quaternions are scalar-last ``(x, y, z, w)``, the order VGGT's
+``quat_to_mat`` reads.
 
 * VGGT predicts a pose encoding ``(..., 9) = [t (3), q (4, xyzw), fov_h, fov_w]`` where ``t`` and
   ``q`` are the world-to-camera translation and rotation, and the fields of view are in radians.
 * Pi3 predicts camera-to-world ``(..., 4, 4)`` poses in OpenCV axes; invert them.
 * DA3 already predicts world-to-camera extrinsics and intrinsics, so it needs no converter.
+
+Torch only, nothing else of primeify: the adapters, the evaluation and the teachers all build on it.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ __all__ = [
     "extri_intri_to_pose_encoding",
     "c2w_to_w2c",
     "to_homogeneous",
+    "points_from_depth",
 ]
 
 
@@ -142,3 +146,25 @@ def to_homogeneous(extrinsics: Tensor) -> Tensor:
     bottom = torch.zeros_like(extrinsics[..., :1, :])
     bottom[..., 0, 3] = 1
     return torch.cat([extrinsics[..., :3, :], bottom], dim=-2)
+
+
+def points_from_depth(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+    """World points from z-depth and cameras: each pixel's ray, scaled by its depth, carried into the world.
+
+    Args:
+        depth: ``(..., H, W)`` z-depth (along the optical axis, not along the ray).
+        intrinsics: ``(..., 3, 3)`` pinhole intrinsics in pixels; pixel (row i, col j) is at ``(u, v) = (j, i)``.
+        extrinsics: ``(..., 3, 4)`` or ``(..., 4, 4)`` world-to-camera extrinsics, OpenCV axes.
+
+    Returns:
+        ``(..., H, W, 3)`` world points in ``depth``'s dtype.
+    """
+    H, W = depth.shape[-2:]
+    rows, cols = torch.meshgrid(torch.arange(H, device=depth.device, dtype=depth.dtype),
+                                torch.arange(W, device=depth.device, dtype=depth.dtype), indexing="ij")
+    pixels = torch.stack([cols, rows, torch.ones_like(rows)], dim=-1)  # (H, W, 3) as (u, v, 1)
+    rays = pixels @ torch.linalg.inv(intrinsics.to(depth.dtype)).transpose(-1, -2).unsqueeze(-3)  # (..., H, W, 3)
+    cam = rays * depth.unsqueeze(-1)  # camera-frame points
+    R, t = extrinsics[..., :3, :3].to(depth.dtype), extrinsics[..., :3, 3].to(depth.dtype)
+    # X_world = R^T (X_cam - t): (..., H, W, 3)
+    return (cam - t[..., None, None, :]) @ R.unsqueeze(-3)
