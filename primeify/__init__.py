@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from importlib import metadata as _metadata
+
 from .attention import PrimeAttention
 from .config import PrimeConfig
 from .distill import Distiller
@@ -45,6 +47,7 @@ from .recipe import RecipeError
 from .router import HeadRouter
 from .spec import AttentionSpec
 from .surgery import (
+    apply_probe_budget,
     apply_thresholds,
     format_routing_report,
     prime_layers,
@@ -56,7 +59,11 @@ from .surgery import (
 )
 from .surrogate import SurrogateAttention
 
-__version__ = "0.1.0"
+# pyproject.toml alone states the version; the installed metadata carries it here.
+try:
+    __version__ = _metadata.version("primeify")
+except _metadata.PackageNotFoundError:  # a source tree on sys.path that was never installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "wrap",
@@ -64,6 +71,7 @@ __all__ = [
     "set_policy",
     "temporary_policy",
     "apply_thresholds",
+    "apply_probe_budget",
     "routing_report",
     "format_routing_report",
     "prime_layers",

@@ -26,6 +26,7 @@ from .passthrough import PassThrough
 from .policy import (
     EXACT,
     MEAN,
+    PROBED,
     STRIDED,
     SURROGATE,
     ExactPolicy,
@@ -70,12 +71,12 @@ class PrimeAttention(PassThrough):
         spec.check(base, path)
         self.config = config if config is not None else PrimeConfig()
         # The runtime settings' only home (the config validated them); changed through set_thresholds/set_min_tokens.
-        self._tau_low, self._tau_high, self._min_tokens = self.config.tau_low, self.config.tau_high, self.config.min_tokens
+        c = self.config
+        self._tau_low, self._tau_high, self._min_tokens, self._probe_budget = c.tau_low, c.tau_high, c.min_tokens, c.probe_budget
         self.spec, self.path = spec, path
         self.base = base
         num_heads, head_dim = spec.num_heads(base), spec.head_dim(base)
         # Initialised on the CPU in float32, then moved: the same seed gives the same weights anywhere.
-        c = self.config
         self.router = HeadRouter(num_heads, head_dim, c.router_hidden, c.query)
         self.surrogate = SurrogateAttention(num_heads, head_dim, c.surrogate_hidden, c.dropout, c.context, c.residual,
                                             c.surrogate)
@@ -123,6 +124,11 @@ class PrimeAttention(PassThrough):
         return self._tau_low, self._tau_high
 
     @property
+    def probe_budget(self) -> float:
+        """The estimated error a cheap mode may make under the ``probe`` policy, unless the policy has its own."""
+        return self._probe_budget
+
+    @property
     def min_tokens(self) -> int | str:
         """Below this many tokens the ``routed``, ``fixed`` and ``static`` policies run the original attention;
         ``"auto"``: the crossover measured on the device that runs the layer (`gate`)."""
@@ -140,6 +146,16 @@ class PrimeAttention(PassThrough):
         """
         check_thresholds(tau_low, tau_high, self.config.saliency)
         self._tau_low, self._tau_high = tau_low, tau_high
+
+    def set_probe_budget(self, budget: float) -> None:
+        """Route the ``probe`` policy at ``budget`` from the next forward on.
+
+        Raises:
+            ValueError: ``budget`` is not a number >= 0; nothing has changed.
+        """
+        if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not budget >= 0:  # NaN fails too
+            raise InputError(f"the probe budget must be a number >= 0, got {budget!r}")
+        self._probe_budget = float(budget)
 
     def set_min_tokens(self, value: int | str) -> None:
         """Run the original attention below ``value`` tokens from the next forward on.
@@ -182,7 +198,7 @@ class PrimeAttention(PassThrough):
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
         gated = isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy)) or (
-            isinstance(self.policy, ProbePolicy) and self.policy.budget is not None)
+            isinstance(self.policy, ProbePolicy) and not self.policy.observe)
         short = gated and N < self.gate(x)
         if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
             s = None
@@ -208,6 +224,20 @@ class PrimeAttention(PassThrough):
             self._check_finite(x, s)
             self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), self._saliency(s, N))
             y = out.transpose(1, 2)  # (B, N, H, d)
+        elif isinstance(self.policy, ProbePolicy):  # the measured criterion: estimated errors decide
+            self._check_routable(mask)
+            # The router runs only where a surrogate may need its routing vector as context.
+            r, s = self.router(q, k) if "surrogate" in self.policy.cheap else (None, None)  # (B, H, N), (B, H)
+            errors = self.probe_errors(q, k, v, r, self.policy.rows, self.policy.cheap)  # (B, H, 3)
+            self._check_finite(x, errors[..., PROBED.index(self.policy.cheap[0])])
+            self.last_probe_errors = errors
+            s = None if s is None else self._saliency(s, N)
+            if self.policy.observe:  # the original output, the estimates recorded
+                self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
+                return self.base(*args, **kwargs)
+            modes = self.policy.assign(errors, self._probe_budget)
+            y = self._routed(q, k, v, r, modes)
+            self._record(modes, s)
         else:
             self._check_routable(mask)
             r, s = self.router(q, k)  # (B, H, N), (B, H)
@@ -216,13 +246,6 @@ class PrimeAttention(PassThrough):
             if isinstance(self.policy, SoftPolicy):
                 y = self._soft(q, k, v, r, self.policy.weights(s, self.thresholds))
                 modes = self.policy.assign(s, self.thresholds)
-            elif isinstance(self.policy, ProbePolicy):  # the measured criterion: estimated errors decide
-                self.last_probe_errors = self.probe_errors(q, k, v, r, self.policy.rows)
-                modes = self.policy.assign(self.last_probe_errors)
-                if self.policy.budget is None:  # observing: the original output, the estimates recorded
-                    self._record(torch.full_like(modes, EXACT), s)
-                    return self.base(*args, **kwargs)
-                y = self._routed(q, k, v, r, modes)
             else:
                 modes = (self.policy.assign(s, self.thresholds) if isinstance(self.policy, RoutedPolicy)
                          else self.policy.assign(s, layer=self.path))
@@ -246,27 +269,37 @@ class PrimeAttention(PassThrough):
         per_frame, special = self.frame_layout or (None, 0)
         return strided_keys(tokens, self.config.key_stride, per_frame, special, device)
 
-    def probe_errors(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, rows: int = 64) -> Tensor:
+    def probe_errors(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor | None, rows: int = PrimeConfig.probe_rows,
+                     modes: tuple[str, ...] = PROBED) -> Tensor:
         """Estimated errors (B, H, 3) of mean pooling, the surrogate and the strided mode (`PROBED` order) at
-        ``rows`` exact probe rows per head, as shares of the layer's output energy (`primeify.probe`).
+        ``rows`` exact probe rows per head, as shares of the layer's output energy (`primeify.probe`); a mode not
+        in ``modes`` is not estimated (inf).
 
         Args:
             q, k, v: (B, H, N, d) of this layer.
-            r: (B, H, N) the router's routing vectors (the surrogate's context).
+            r: (B, H, N) the router's routing vectors (the surrogate's context); needed only for the surrogate.
             rows: probe rows per head.
+            modes: the `PROBED` modes to estimate.
         """
         B, H, N, d = v.shape
         index, logits, exact = exact_rows(q, k, v, self.spec.scale(self.base), rows)  # (R,), (B, H, R, N), (B, H, R, d)
-        heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
-        qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
-        surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk, at=index)  # (B * H, R, d)
-        proj = cast(nn.Linear, (self.tuned if self.tuned is not None else self.base).proj)
-        weight = proj.weight  # (C, H * d)
-        mean = v.float().mean(dim=2, keepdim=True).expand_as(exact)  # (B, H, R, d)
-        kept, bias = self.strided_keys(N, v.device)
-        strided = (logits[..., kept] + bias).softmax(dim=-1) @ v[:, :, kept].float()  # (B, H, R, d)
-        return torch.stack([projected_error(exact, mean, weight), projected_error(exact, surrogate.view(B, H, -1, d), weight),
-                            projected_error(exact, strided, weight)], dim=-1)
+        weight = cast(nn.Linear, (self.tuned if self.tuned is not None else self.base).proj).weight  # (C, H * d)
+        errors = torch.full((B, H, len(PROBED)), torch.inf, device=v.device)
+        if "mean" in modes:
+            mean = v.float().mean(dim=2, keepdim=True).expand_as(exact)  # (B, H, R, d)
+            errors[..., 0] = projected_error(exact, mean, weight)
+        if "surrogate" in modes:
+            if r is None:
+                raise ValueError("the surrogate's error needs the router's routing vectors r")
+            heads = torch.arange(H, device=v.device).repeat(B)  # head of each flattened (b, h) pair
+            qk = (q.reshape(B * H, N, d), k.reshape(B * H, N, d)) if self.surrogate.needs_qk else ()
+            surrogate = self.surrogate(v.reshape(B * H, N, d), r.reshape(B * H, N), heads, *qk, at=index)  # (B * H, R, d)
+            errors[..., 1] = projected_error(exact, surrogate.view(B, H, -1, d), weight)
+        if "strided" in modes:
+            kept, bias = self.strided_keys(N, v.device)
+            strided = (logits[..., kept] + bias).softmax(dim=-1) @ v[:, :, kept].float()  # (B, H, R, d)
+            errors[..., 2] = projected_error(exact, strided, weight)
+        return errors
 
     # -- modes -------------------------------------------------------------------------------------
     def _attention(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -275,8 +308,9 @@ class PrimeAttention(PassThrough):
             q, k, v, attn_mask=mask, dropout_p=self.spec.dropout_p(self.base), scale=self.spec.scale(self.base)
         )
 
-    def _routed(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor, modes: Tensor) -> Tensor:
-        """Hard routing: each mode batched over its (sample, head) pairs. Returns (B, N, H, d).
+    def _routed(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor | None, modes: Tensor) -> Tensor:
+        """Hard routing: each mode batched over its (sample, head) pairs (``r``, the router's routing vectors, is
+        read at surrogate pairs only). Returns (B, N, H, d).
 
         The merged layout is written in one sequential pass that already holds the mean heads (constant over the
         tokens), then head by head for the others: a copy into the view ``y[b, :, h]`` is several times faster on
@@ -295,6 +329,7 @@ class PrimeAttention(PassThrough):
             for (b, h), head in zip(strided, out[0]):
                 y[b, :, h] = head
         surrogate = _pairs(modes, SURROGATE)
+        r = cast(Tensor, r)  # None only from a probe without the surrogate among its modes: no surrogate pairs
         if surrogate and self.surrogate.can_write_pairs(v):  # inference: chunked, straight into y
             self.surrogate.write_pairs(y, v, r, surrogate)
         elif surrogate:

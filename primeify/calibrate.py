@@ -1,13 +1,14 @@
-"""Thresholds calibrated to a target the user names: an exact-head budget, a fidelity floor, or both.
+"""Routing calibrated to a target the user names: an exact-head budget, a fidelity floor, or both.
 
-Saliencies are collected once, on the teacher's own hidden states (every layer exact, routers
-observing: what the distilled routers saw in training). Each candidate exact share ``e`` gives the
-global thresholds that send a share ``e`` of those saliencies to exact attention and ``mean_fraction``
-to mean pooling; the routed model is then run at each candidate and checked against the teacher on
-the same samples: the mode mix it really has, pose AUC@30 and depth AbsRel with the teacher's
-predictions as the truth, and time. The chosen point is the cheapest (fewest exact heads) that meets
-every target. No candidate meeting them all is reported as such, with the closest point, never
-silently capped.
+Under the probe criterion the knob is the probe's budget, else the router's thresholds. The probes' estimated
+errors (or the routers' saliencies) are collected once, on the teacher's own hidden states (every layer exact,
+probes or routers observing: what the distilled routers saw in training). Each candidate exact share ``e``
+gives the budget that sends a share ``e`` of those errors to exact attention (or the global thresholds that
+send a share ``e`` of the saliencies to exact attention and ``mean_fraction`` to mean pooling); the routed
+model is then run at each candidate and checked against the teacher on the same samples: the mode mix it
+really has, pose AUC@30 and depth AbsRel with the teacher's predictions as the truth, and time. The chosen
+point is the cheapest (fewest exact heads) that meets every target. No candidate meeting them all is reported
+as such, with the closest point, never silently capped.
 
 Targets (``key=value``): ``exact=0.08`` (at most 8 % of heads exact on the routed model),
 ``auc_drop=0.01`` (pose AUC@30 against the teacher at least 0.99), ``abs_rel=0.02`` (depth AbsRel
@@ -27,13 +28,14 @@ from .compare import add_counts, heads_per_mode, run_under
 from .errors import InputError
 from .evaluate.metrics import depth_metrics, pose_metrics
 from .policy import ProbePolicy
-from .surgery import apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
+from .surgery import apply_probe_budget, apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
 
 if TYPE_CHECKING:
     from .adapters import Adapter
 
-__all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "calibrate_probe_budget", "thresholds_for",
-           "calibrate_thresholds", "explore", "choose", "format_tradeoff"]
+__all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "collect_probe_errors", "budget_for",
+           "calibrate_probe_budget", "thresholds_for", "calibrate_thresholds", "criterion_of", "apply_point", "explore",
+           "choose", "format_tradeoff"]
 
 TARGETS = ("exact", "auc_drop", "abs_rel")
 CANDIDATES = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.20, 0.30, 0.50, 1.0)
@@ -73,24 +75,42 @@ def collect_saliencies(model: nn.Module, forward: Callable, batches: Iterable[Te
 
 
 @torch.no_grad()
-def calibrate_probe_budget(model: nn.Module, forward: Callable, batches: Iterable[Tensor], exact_fraction: float,
-                           rows: int = 64, cheap: tuple[str, ...] = ("mean", "surrogate")) -> float:
-    """The `ProbePolicy` budget that sends ``exact_fraction`` of the (sample, layer, head) pairs of ``batches`` to
-    exact attention: a head goes exact when even its better cheap mode's estimated error exceeds the budget, so
-    the budget is that quantile of the better cheap mode's error, on the teacher's own hidden states (every layer
-    exact, the probes observing), like the thresholds of `collect_saliencies`."""
-    if not 0.0 <= exact_fraction <= 1.0:
-        raise InputError(f"exact_fraction must be in [0, 1], got {exact_fraction}")
+def collect_probe_errors(model: nn.Module, forward: Callable, batches: Iterable[Tensor], rows: int | None = None,
+                         cheap: tuple[str, ...] | None = None) -> Tensor:
+    """Sorted best estimated errors (the smallest among the probe's cheap modes) of every (sample, layer, head) of
+    ``batches``, on the teacher's own hidden states: every layer exact, the probes observing (as
+    `collect_saliencies` for the router).
+
+    Args:
+        rows, cheap: the probe's rows and cheap modes (None: the layers' build config, `PrimeConfig.probe_rows`
+            and ``probe_modes``).
+    """
     layers = list(prime_layers(model, required=True).values())
     device = next(model.parameters()).device
+    options = {"observe": True, **({"rows": rows} if rows is not None else {}), **({"cheap": cheap} if cheap else {})}
     best = []
-    policy = ProbePolicy(rows=rows, cheap=cheap)  # observing
-    with temporary_policy(model, "probe", rows=rows, cheap=cheap), min_tokens_set_to(layers, 0):
+    with temporary_policy(model, "probe", **options), min_tokens_set_to(layers, 0):
         for images in batches:
             forward(model, images.to(device))
-            best += [policy.best_error(cast(Tensor, layer.last_probe_errors)).flatten().float().cpu() for layer in layers]
-    errors = torch.cat(best)
+            best += [cast(ProbePolicy, layer.policy).best_error(cast(Tensor, layer.last_probe_errors)).flatten().float().cpu()
+                     for layer in layers]
+    return torch.cat(best).sort().values
+
+
+def budget_for(errors: Tensor, exact_fraction: float) -> float:
+    """The probe budget sending ``exact_fraction`` of the best estimated ``errors`` to exact attention: a head goes
+    exact when even its best cheap mode's error exceeds the budget."""
+    if not 0.0 <= exact_fraction <= 1.0:
+        raise InputError(f"exact_fraction must be in [0, 1], got {exact_fraction}")
     return float(torch.quantile(errors, 1.0 - exact_fraction)) if exact_fraction > 0 else float(errors.max()) + 1.0
+
+
+def calibrate_probe_budget(model: nn.Module, forward: Callable, batches: Iterable[Tensor], exact_fraction: float,
+                           rows: int | None = None, cheap: tuple[str, ...] | None = None) -> float:
+    """The `ProbePolicy` budget for one exact share, from the errors of ``batches`` (see `collect_probe_errors`)."""
+    if not 0.0 <= exact_fraction <= 1.0:  # before any forward
+        raise InputError(f"exact_fraction must be in [0, 1], got {exact_fraction}")
+    return budget_for(collect_probe_errors(model, forward, batches, rows, cheap), exact_fraction)
 
 
 def thresholds_for(s: Tensor, exact_fraction: float, mean_fraction: float, saliency: str) -> tuple[float, float]:
@@ -111,11 +131,27 @@ def calibrate_thresholds(model: nn.Module, forward: Callable, batches: Iterable[
     return thresholds_for(s, exact_fraction, mean_fraction, next(iter(prime_layers(model).values())).config.saliency)
 
 
+def criterion_of(model: nn.Module) -> str:
+    """The wrapped model's criterion (`PrimeConfig.criterion`): what its ``routed`` policy decides by."""
+    return next(iter(prime_layers(model, required=True).values())).config.criterion
+
+
+def apply_point(model: nn.Module, point: dict[str, Any]) -> None:
+    """Give the model an explored point's routing: its probe budget, or its thresholds."""
+    if "budget" in point:
+        apply_probe_budget(model, point["budget"])
+    else:
+        apply_thresholds(model, point["tau_low"], point["tau_high"])
+
+
 @torch.no_grad()
 def explore(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], mean_fraction: float,
             candidates: Sequence[float] = CANDIDATES) -> list[dict[str, Any]]:
-    """One row per candidate exact share: thresholds, the routed mix, fidelity to the teacher, seconds."""
-    s = collect_saliencies(model, adapter.forward, (images[None] for images in samples))
+    """One row per candidate exact share: the routing that gives it (the probe's budget under the probe
+    criterion, else thresholds), the routed mix, fidelity to the teacher, seconds."""
+    probe = criterion_of(model) == "probe"
+    batches = [images[None] for images in samples]
+    found = (collect_probe_errors if probe else collect_saliencies)(model, adapter.forward, batches)
     units = next(iter(prime_layers(model).values())).config.saliency
     teacher = []
     for images in samples:
@@ -124,8 +160,12 @@ def explore(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], mean_
         teacher.append({k: v.float() for k, v in adapter.geometry(outputs, H, W).items()})
     rows = []
     for fraction in candidates:
-        tau = thresholds_for(s, fraction, mean_fraction, units)
-        apply_thresholds(model, *tau)
+        if probe:
+            point: dict[str, Any] = {"budget": budget_for(found, fraction)}
+        else:
+            tau = thresholds_for(found, fraction, mean_fraction, units)
+            point = {"tau_low": tau[0], "tau_high": tau[1]}
+        apply_point(model, point)
         totals: dict[str, dict[str, int]] = {}
         aucs, rels, began = [], [], time.perf_counter()
         for images, truth in zip(samples, teacher):
@@ -138,8 +178,7 @@ def explore(adapter: Adapter, model: nn.Module, samples: Sequence[Tensor], mean_
             rels.append(float(depth_metrics(pred["depth"][0].float(), truth["depth"][0], align="frame")["abs_rel"]))
         counts = heads_per_mode(totals)
         total = max(1, sum(counts.values()))
-        rows.append({"exact_fraction": fraction, "tau_low": tau[0], "tau_high": tau[1],
-                     "mix": {k: v / total for k, v in counts.items()},
+        rows.append({"exact_fraction": fraction, **point, "mix": {k: v / total for k, v in counts.items()},
                      "auc_vs_teacher": sum(aucs) / len(aucs) if aucs else 1.0, "abs_rel_vs_teacher": sum(rels) / len(rels),
                      "seconds": time.perf_counter() - began})
     return rows
@@ -165,12 +204,16 @@ def choose(rows: list[dict[str, Any]], targets: dict[str, float]) -> tuple[dict[
 
 def format_tradeoff(rows: list[dict[str, Any]], chosen: dict[str, Any] | None = None) -> str:
     """The explored trade-off as a table; the chosen row marked with ``*``."""
-    lines = [f"  {'asked exact':>11} {'tau_low':>10} {'tau_high':>10} {'mean':>6} {'surr':>6} {'exact':>6} "
+    probe = bool(rows) and "budget" in rows[0]
+    routing = f"{'budget':>10}" if probe else f"{'tau_low':>10} {'tau_high':>10}"
+    lines = [f"  {'asked exact':>11} {routing} {'mean':>6} {'surr':>6} {'strid':>6} {'exact':>6} "
              f"{'AUC@30 vs teacher':>18} {'AbsRel vs teacher':>18} {'seconds':>8}"]
     for r in rows:
         mark = "*" if r is chosen else " "
         m = r["mix"]
-        lines.append(f"{mark} {r['exact_fraction']:>11.2f} {r['tau_low']:>10.4g} {r['tau_high']:>10.4g} "
-                     f"{100 * m['mean']:>5.1f}% {100 * m['surrogate']:>5.1f}% {100 * m['exact']:>5.1f}% "
-                     f"{r['auc_vs_teacher']:>18.4f} {r['abs_rel_vs_teacher']:>18.4f} {r['seconds']:>8.2f}")
+        point = f"{r['budget']:>10.4g}" if probe else f"{r['tau_low']:>10.4g} {r['tau_high']:>10.4g}"
+        lines.append(f"{mark} {r['exact_fraction']:>11.2f} {point} "
+                     f"{100 * m['mean']:>5.1f}% {100 * m['surrogate']:>5.1f}% {100 * m['strided']:>5.1f}% "
+                     f"{100 * m['exact']:>5.1f}% {r['auc_vs_teacher']:>18.4f} {r['abs_rel_vs_teacher']:>18.4f} "
+                     f"{r['seconds']:>8.2f}")
     return "\n".join(lines)

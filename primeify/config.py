@@ -11,15 +11,19 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CHOICES", "BOUNDS"]
+__all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CRITERIA", "PROBE_MODES", "CHOICES", "BOUNDS"]
 
 SALIENCY_UNITS = ("absolute", "relative")
+CRITERIA = ("saliency", "probe")  # what decides a head's mode: the paper's router, or errors measured at probe rows
+# The cheap modes the probe may choose (cheapest first, "+"-joined): every non-empty subset of the three.
+PROBE_MODES = ("mean", "surrogate", "strided", "mean+surrogate", "mean+strided", "surrogate+strided",
+               "mean+surrogate+strided")
 # The allowed values of PrimeConfig's fields, in one place: the recipes' `surgery` section is derived from them.
 CHOICES = {"saliency": SALIENCY_UNITS, "routing": ("three", "binary"), "query": ("pooled", "mean"),
            "context": ("routed", "mean"), "residual": (True, False), "surrogate": ("mlp", "linear"),
-           "tuned_projections": (True, False)}
-BOUNDS = {"key_stride": (1, None), "router_hidden": (1, None), "surrogate_hidden": (1, None), "dropout": (0.0, 0.99),
-          "min_tokens": (0, None),
+           "tuned_projections": (True, False), "criterion": CRITERIA, "probe_modes": PROBE_MODES}
+BOUNDS = {"key_stride": (1, None), "probe_rows": (1, None), "probe_budget": (0.0, None), "router_hidden": (1, None),
+          "surrogate_hidden": (1, None), "dropout": (0.0, 0.99), "min_tokens": (0, None),
           "soft_temperature": (1e-6, None), "seed": (0, None)}  # (minimum, maximum), inclusive
 
 
@@ -40,9 +44,9 @@ def check_thresholds(tau_low: float, tau_high: float, saliency: str | None = "ab
 class PrimeConfig:
     """What `primeify.wrap` builds into every target: frozen, so that layers may share one.
 
-    ``tau_low``, ``tau_high`` and ``min_tokens`` are the initial values of each layer's runtime settings;
-    after wrapping they live on the layers (`PrimeAttention.set_thresholds`, `PrimeAttention.set_min_tokens`,
-    `primeify.apply_thresholds`).
+    ``tau_low``, ``tau_high``, ``probe_budget`` and ``min_tokens`` are the initial values of each layer's runtime
+    settings; after wrapping they live on the layers (`PrimeAttention.set_thresholds`, `PrimeAttention.set_probe_budget`,
+    `PrimeAttention.set_min_tokens`, `primeify.apply_thresholds`).
 
     Args:
         router_hidden: hidden size of each head's gated attention pooling (paper: 64).
@@ -68,6 +72,14 @@ class PrimeConfig:
             (``distill.stage2.train_exact_projections``); ``base`` and the exact policy keep the original ones.
         key_stride: the strided mode's stride: every query attends to each frame's special tokens and every
             ``key_stride``-th patch token (`primeify.strided`).
+        criterion: what the ``routed`` policy decides a head's mode by. ``"saliency"``: the paper's router and
+            thresholds (`RoutedPolicy`). ``"probe"``: the measured criterion (`ProbePolicy`): each head to the
+            cheapest of ``probe_modes`` whose error, estimated from ``probe_rows`` exact attention rows, is at most
+            the layer's ``probe_budget``, else exact attention.
+        probe_modes: the cheap modes the probe chooses among, ``"+"``-joined (`PROBE_MODES`). Without
+            ``surrogate`` no router runs at inference.
+        probe_rows: exact attention rows per head the probe estimates errors from (linear in N).
+        probe_budget: the estimated error (a share of the layer's output energy) a cheap mode may make.
         targets: module paths or ``re:`` patterns; required by the ``generic`` adapter and, for
             the other adapters, a replacement of the targets they find.
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
@@ -91,6 +103,10 @@ class PrimeConfig:
     surrogate: str = "mlp"
     tuned_projections: bool = False
     key_stride: int = 4
+    criterion: str = "saliency"
+    probe_modes: str = "mean+strided"
+    probe_rows: int = 16
+    probe_budget: float = 0.05
     targets: list[str] | None = None
     check_finite: bool = True
     min_tokens: int | str = 0
@@ -107,7 +123,7 @@ class PrimeConfig:
             value = getattr(self, name)
             if name == "min_tokens" and value == "auto":
                 continue
-            if value < low or (high is not None and value > high):
+            if not value >= low or (high is not None and value > high):  # NaN fails too
                 raise InputError(f"{name} must be in [{low}, {high if high is not None else 'inf'}], got {value}")
         if isinstance(self.targets, str):
             object.__setattr__(self, "targets", [self.targets])  # frozen: set once, before anyone sees it

@@ -21,14 +21,14 @@ from torch import Tensor, nn
 from torch.utils.data import Subset
 
 from . import export, gate
-from .calibrate import calibrate_thresholds, choose, explore
+from .calibrate import apply_point, calibrate_probe_budget, calibrate_thresholds, choose, explore
 from .compare import add_counts, heads_per_mode, output_errors, run_under
 from .errors import InputError, InputNotFoundError
 from .gate import AutoGate
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
 from .runs import RUN_RECORD, RunFolder, refuse_changes
 from .seeds import derive_seed
-from .surgery import apply_thresholds, prime_layers, set_policy, share_gate, wrap
+from .surgery import apply_probe_budget, apply_thresholds, prime_layers, set_policy, share_gate, wrap
 from .teachers.source import resolve_teacher
 
 if TYPE_CHECKING:
@@ -230,11 +230,17 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
     ``summary``, which the artifact embeds."""
     seed, export_cfg = cfg["distill"]["seed"], cfg["export"]
     wrap(model, cfg["backbone"], config={**cfg["surgery"], "seed": seed, "tau_low": export_cfg["tau_low"],
-                                         "tau_high": export_cfg["tau_high"],
+                                         "tau_high": export_cfg["tau_high"], "probe_budget": export_cfg["probe_budget"],
                                          "tuned_projections": cfg["distill"]["stage2"]["train_exact_projections"]})
     # min_tokens "auto", measured where the conversion runs (at the mix the thresholds aim for), kept in the artifact
-    mix = (export_cfg["mean_fraction"], 1.0 - export_cfg["mean_fraction"] - export_cfg["exact_fraction"],
-           export_cfg["exact_fraction"])
+    exact = export_cfg["exact_fraction"]
+    if cfg["surgery"]["criterion"] == "probe":  # (mean, surrogate, exact, strided): the probe's modes share the rest
+        modes = cfg["surgery"]["probe_modes"].split("+")
+        share = (1.0 - exact) / len(modes)
+        mix: tuple[float, ...] = (*(share if m in modes else 0.0 for m in ("mean", "surrogate")), exact,
+                                  share if "strided" in modes else 0.0)
+    else:
+        mix = (export_cfg["mean_fraction"], max(0.0, 1.0 - export_cfg["mean_fraction"] - exact), min(1.0, exact))
     share_gate(model, AutoGate(folder.out / gate.CACHE_NAME, mix, log=log))
 
     from .distill.trainer import Distiller
@@ -253,18 +259,24 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
     summary["stages"] = [vars(s) for s in stages]
     if not distiller.accelerator.is_main_process:
         return
+    if export_cfg["thresholds"] == "calibrate":  # the probe's budget at the same exact share, whichever criterion
+        budget = calibrate_probe_budget(model, adapter.forward, _batches(cast("SizedDataset", val), cfg["data"]["batch_size"]),
+                                        export_cfg["exact_fraction"])
+        apply_probe_budget(model, budget)
     floors = {k: export_cfg[f"max_{k}"] for k in ("auc_drop", "abs_rel") if export_cfg[f"max_{k}"] is not None}
     if floors:  # the fidelity floor needs the trained surrogates: chosen after stage 2, on the held-out samples
         held = cast("SizedDataset", val)
         rows = explore(adapter, model, [held[i]["images"] for i in range(len(held))], export_cfg["mean_fraction"])
         chosen, reachable = choose(rows, floors)
-        apply_thresholds(model, chosen["tau_low"], chosen["tau_high"])
+        apply_point(model, chosen)
         summary["calibration"] = {"targets": floors, "reachable": reachable, "chosen": chosen, "explored": rows}
         if not reachable:
             log(f"WARNING: no explored point meets {floors}; exported the closest (exact share "
                 f"{chosen['mix']['exact']:.3f}); see summary.json")
-    first = next(iter(prime_layers(model).values()))  # one global pair: fixed, or calibrated
+    first = next(iter(prime_layers(model).values()))  # one global pair and budget: fixed, or calibrated
     summary["thresholds"] = {"mode": export_cfg["thresholds"], "tau_low": first.tau_low, "tau_high": first.tau_high}
+    summary["probe_budget"] = {"mode": export_cfg["thresholds"], "budget": first.probe_budget}
+    summary["criterion"] = first.config.criterion
     if val is not None:
         summary["held_out"] = held_out_report(model, adapter.forward, val, cfg["data"]["batch_size"])
     summary["seconds"] = time.perf_counter() - began
@@ -278,11 +290,12 @@ def format_summary(summary: dict[str, Any]) -> str:
     for stage in summary["stages"]:
         losses = ", ".join(f"{k} {v:.4f}" for k, v in stage["losses"].items())
         lines.append(f"  {stage['name']}: {stage['steps']} steps, final losses {losses}")
-    t = summary["thresholds"]
-    lines.append(f"  thresholds ({t['mode']}): tau_low {t['tau_low']:.4g}, tau_high {t['tau_high']:.4g}")
+    t, b = summary["thresholds"], summary["probe_budget"]
+    lines.append(f"  criterion {summary['criterion']}: probe budget ({b['mode']}) {b['budget']:.4g}; router thresholds "
+                 f"({t['mode']}): tau_low {t['tau_low']:.4g}, tau_high {t['tau_high']:.4g}")
     if "held_out" in summary:
         held = summary["held_out"]
-        mix = ", ".join(f"{k} {100 * v:.1f} %" for k, v in held["mix"].items())
+        mix = ", ".join(f"{k} {100 * v:.1f} %" for k, v in held["mix"].items() if v > 0)
         lines.append(f"  routing on {summary['held_out_samples']} held-out samples: {mix}; "
                      f"relative output error {held['relative_output_error']:.4f}")
     if summary["skipped_images"]:

@@ -1,14 +1,16 @@
 """Artifacts: the trained routers and surrogates of a wrapped model, and nothing else.
 
 A folder with ``primeify_config.json`` (format and primeify versions, backbone, target paths, the build
-config, each layer's runtime settings (thresholds, ``min_tokens``), the static plan if any, a fingerprint
+config, each layer's runtime settings (thresholds, probe budget, ``min_tokens``), the static plan if any, a fingerprint
 of the base weights, a free-form summary) and ``primeify_model.safetensors`` (the weights primeify trains,
 keyed ``<target>.<name>``: routers, surrogates and, when distillation tuned them, the routed path's own
 projections ``<target>.tuned.qkv.weight`` ...), in float32. The base model's weights are never written:
 an artifact loads onto the very checkpoint it was distilled from. No pickles: JSON and safetensors only.
 
-Format versions: 2 is written. 1 is read: its tuned base projections (``<target>.base.qkv.weight``) become
-the routed path's own (``<target>.tuned.qkv.weight``), and its layers take the build config's ``min_tokens``.
+Format versions: 3 is written (2 with the criterion, the probe's settings and each layer's budget). 2 and 1 are
+read: their layers take the build config's probe settings (criterion ``saliency``: they route as they did);
+version 1's tuned base projections (``<target>.base.qkv.weight``) become the routed path's own
+(``<target>.tuned.qkv.weight``), and its layers take the build config's ``min_tokens``.
 """
 
 from __future__ import annotations
@@ -28,15 +30,15 @@ from .attention import PrimeAttention
 from .config import PrimeConfig, check_thresholds
 from .errors import ArtifactError
 from .files import atomic_write, write_json
-from .policy import THREE_MODES, RoutedPolicy, StaticPolicy, make_policy
+from .policy import MODE_NAMES, ProbePolicy, RoutedPolicy, StaticPolicy, make_policy
 
-__all__ = ["save", "load", "read_artifact", "write_thresholds", "write_static_plan", "Artifact", "CONFIG_NAME",
-           "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
+__all__ = ["save", "load", "read_artifact", "write_thresholds", "write_probe_budget", "write_static_plan", "Artifact",
+           "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
 
 CONFIG_NAME = "primeify_config.json"
 WEIGHTS_NAME = "primeify_model.safetensors"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 WEIGHTS_DTYPE = "float32"  # of every weight primeify trains and saves, whatever the base model's dtype
 
 
@@ -55,8 +57,8 @@ def _fingerprint(layers: dict[str, PrimeAttention]) -> str:
 def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None = None) -> Path:
     """Write the artifact of a wrapped model to the folder ``path`` (created; files replaced atomically).
 
-    It holds everything that decides how the model runs routed: the build config, each layer's thresholds and
-    ``min_tokens``, its static plan where every layer has one, and the weights primeify trains (float32).
+    It holds everything that decides how the model runs routed: the build config, each layer's thresholds, probe
+    budget and ``min_tokens``, its static plan where every layer has one, and the weights primeify trains (float32).
     """
     from .surgery import WrapState, check_not_merged, prime_layers
 
@@ -83,6 +85,7 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         "config": state.config.to_dict(),
         "weights_dtype": WEIGHTS_DTYPE,
         "thresholds": thresholds,
+        "probe_budget": {p: _budget(layer) for p, layer in layers.items()},
         "min_tokens": {p: layer.min_tokens for p, layer in layers.items()},
         "base_fingerprint": _fingerprint(layers),
         "static_plan": {p: list(cast(StaticPolicy, layer.static_plan).modes) for p, layer in layers.items()} if static else None,
@@ -91,6 +94,12 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     atomic_write(out / WEIGHTS_NAME, lambda f: save_file(tensors, f, metadata={"format": "pt"}))
     write_json(out / CONFIG_NAME, meta)
     return out
+
+
+def _budget(layer: PrimeAttention) -> float:
+    """The layer's probe budget, or the one its probe policy overrides it with (as thresholds in `save`)."""
+    policy = layer.policy
+    return policy.budget if isinstance(policy, ProbePolicy) and policy.budget is not None else layer.probe_budget
 
 
 @dataclass
@@ -102,6 +111,7 @@ class Artifact:
     targets: list[str]
     config: PrimeConfig
     thresholds: dict[str, dict[str, float]]
+    probe_budget: dict[str, float]
     min_tokens: dict[str, int | str]
     fingerprint: str
     tensors: dict[str, torch.Tensor]
@@ -109,14 +119,14 @@ class Artifact:
     static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.static`)
 
     @property
-    def mix(self) -> tuple[float, float, float]:
-        """The shares of heads (mean, surrogate, exact) it routed its held-out samples to (the paper's mix if
-        not recorded): what ``min_tokens: auto`` times the layer at."""
+    def mix(self) -> tuple[float, float, float, float]:
+        """The shares of heads per mode (`Mode` order: mean, surrogate, exact, strided) it routed its held-out
+        samples to (the paper's mix if not recorded): what ``min_tokens: auto`` times the layer at."""
         shares = self.summary.get("held_out", {}).get("mix")
         if not shares:
-            return 0.5, 0.42, 0.08
-        mean, surrogate, exact = (float(shares.get(m, 0.0)) for m in THREE_MODES)
-        return mean, surrogate, exact
+            return 0.5, 0.42, 0.08, 0.0
+        mean, surrogate, exact, strided = (float(shares.get(m, 0.0)) for m in MODE_NAMES)
+        return mean, surrogate, exact, strided
 
     def check_against(self, model: nn.Module, backbone: str, layers: dict[str, PrimeAttention]) -> None:
         """Raise `ArtifactError` unless the artifact fits these (not yet inserted) layers."""
@@ -161,15 +171,18 @@ class Artifact:
                 for name, param in layer.prime_parameters().items():
                     param.copy_(self.tensors[f"{p}.{name}"])
                 layer.set_thresholds(self.thresholds[p]["tau_low"], self.thresholds[p]["tau_high"])  # read_artifact checked them
+                layer.set_probe_budget(self.probe_budget[p])
                 layer.set_min_tokens(self.min_tokens[p])
                 layer.set_static_plan(None if self.static_plan is None else self.static_plan[p])  # check_against: fits
-                layer.policy = layer.static_plan or make_policy("routed", layer.config)  # binary routing stays binary
+                # its criterion's policy: binary routing stays binary, the probe keeps its rows and modes
+                layer.policy = layer.static_plan or make_policy("routed", layer.config)
 
 
 def _built(config: PrimeConfig) -> dict[str, Any]:
     """What a layer's build config decides about the artifact's weights and routing: all of it but the seed of
     the initialisation and the initial runtime settings, which loading replaces."""
-    return {k: v for k, v in config.to_dict().items() if k not in ("seed", "tau_low", "tau_high", "min_tokens")}
+    runtime = ("seed", "tau_low", "tau_high", "probe_budget", "min_tokens")
+    return {k: v for k, v in config.to_dict().items() if k not in runtime}
 
 
 def read_artifact(path: str | Path) -> Artifact:
@@ -191,11 +204,14 @@ def read_artifact(path: str | Path) -> Artifact:
                                        **({"tuned_projections": True} if tuned_v1 else {})})
         targets = list(meta["targets"])
         min_tokens = meta.get("min_tokens") or dict.fromkeys(targets, config.min_tokens)  # version 1: the build value
+        budgets = meta.get("probe_budget") or dict.fromkeys(targets, config.probe_budget)  # versions 1, 2: the build value
         artifact = Artifact(folder, meta["backbone"], targets, config, dict(meta["thresholds"]),
-                            {p: min_tokens[p] for p in targets}, meta["base_fingerprint"], {}, dict(meta.get("summary") or {}))
+                            {p: float(budgets[p]) for p in targets}, {p: min_tokens[p] for p in targets},
+                            meta["base_fingerprint"], {}, dict(meta.get("summary") or {}))
         for target in targets:  # checked here: loading sets them on the layers after the weights
             check_thresholds(artifact.thresholds[target]["tau_low"], artifact.thresholds[target]["tau_high"], config.saliency)
-            PrimeConfig(min_tokens=artifact.min_tokens[target])  # a count >= 0 or "auto", else ValueError
+            # a count >= 0 or "auto", a budget >= 0; else ValueError
+            PrimeConfig(min_tokens=artifact.min_tokens[target], probe_budget=artifact.probe_budget[target])
         if meta.get("static_plan") is not None:
             plan = meta["static_plan"]
             if sorted(plan) != sorted(targets):
@@ -237,6 +253,15 @@ def write_thresholds(path: str | Path, tau_low: float, tau_high: float, record: 
     check_thresholds(tau_low, tau_high, artifact.config.saliency)
     _update_config(artifact, {"thresholds": {p: {"tau_low": tau_low, "tau_high": tau_high} for p in artifact.targets}},
                    "calibration", record)
+
+
+def write_probe_budget(path: str | Path, budget: float, record: dict[str, Any]) -> None:
+    """Write the probe budget ``budget`` for every layer into the artifact at ``path``, keeping ``record`` (how it
+    was chosen) in its summary under ``probe_calibration``; the weights are not touched (a model in memory:
+    `primeify.apply_probe_budget`)."""
+    artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
+    PrimeConfig(probe_budget=budget)  # a number >= 0, else ValueError
+    _update_config(artifact, {"probe_budget": dict.fromkeys(artifact.targets, float(budget))}, "probe_calibration", record)
 
 
 def write_static_plan(path: str | Path, plan: dict[str, tuple[int, ...]] | None, record: dict[str, Any]) -> None:

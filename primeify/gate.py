@@ -56,11 +56,11 @@ class AutoGate:
 
     Args:
         cache: the JSON file that keeps the measurements across processes (None: memory only).
-        fractions: the mode mix (mean, surrogate, exact) to time Prime at: the artifact's held-out mix.
+        fractions: the mode mix (mean, surrogate, exact[, strided]) to time Prime at: the artifact's held-out mix.
         log: where the one line per measurement goes (stderr by default).
     """
 
-    def __init__(self, cache: Path | None = None, fractions: tuple[float, float, float] = (0.5, 0.42, 0.08),
+    def __init__(self, cache: Path | None = None, fractions: tuple[float, ...] = (0.5, 0.42, 0.08),
                  log: Callable[[str], None] | None = None) -> None:
         self.cache, self.fractions = cache, fractions
         self.log = log or (lambda line: print(line, file=sys.stderr))

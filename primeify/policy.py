@@ -8,12 +8,15 @@
 - ``fixed``: each sample's heads ranked by saliency and split in given proportions, for
   benchmarks and calibration while routers are untrained.
 - ``probe``: the measured criterion: each head to the cheapest mode whose error, estimated from a few exact
-  attention rows, is under a budget (`ProbePolicy`).
+  attention rows, is under a budget (`ProbePolicy`); ``observe=True`` records the estimates beside exact attention.
 - ``static``: one mode per head, the same for every input (`primeify.static` derives plans): no
   routing decision at inference, the router run only for the surrogate heads.
 
-``routed`` and ``soft`` without thresholds of their own (the default) follow those of the layer
-they run in, which it passes to ``assign``/``weights`` at every forward (`PrimeAttention.set_thresholds`).
+``routed`` is the layer's own criterion (`PrimeConfig.criterion`): the router's saliency at thresholds
+(`RoutedPolicy`; also by the name ``saliency``, whatever the criterion), or the probe (`ProbePolicy`).
+``routed``, ``soft`` and ``probe`` without thresholds or a budget of their own (the default) follow those of
+the layer they run in, which it passes to ``assign``/``weights`` at every forward
+(`PrimeAttention.set_thresholds`, `PrimeAttention.set_probe_budget`).
 
 A `LayerPolicy` computes the layer itself from its q, k, v: distillation's stage 1
 (`primeify.distill.stage1.Stage1Policy`) is one, set by the trainer as a policy object.
@@ -217,20 +220,21 @@ class SoftPolicy(_ThresholdPolicy):
         return self.weights(saliency, thresholds).argmax(dim=-1)
 
 
-def split_counts(num_heads: int, fractions: tuple[float, float, float]) -> tuple[int, int, int]:
-    """Head counts (mean, surrogate, exact) closest to ``fractions`` (largest-remainder rounding;
-    ties go to the cheaper mode)."""
+def split_counts(num_heads: int, fractions: tuple[float, ...]) -> tuple[int, ...]:
+    """Head counts per mode closest to ``fractions`` (in `Mode` order: mean, surrogate, exact[, strided]) by
+    largest-remainder rounding; ties go to the cheaper mode."""
     raw = [f * num_heads for f in fractions]
     counts = [math.floor(x + 1e-9) for x in raw]
-    remainders = sorted(range(3), key=lambda i: (-(raw[i] - counts[i]), i))
+    remainders = sorted(range(len(raw)), key=lambda i: (-(raw[i] - counts[i]), COST_RANK[Mode(i)]))
     for i in remainders[: num_heads - sum(counts)]:
         counts[i] += 1
-    return counts[0], counts[1], counts[2]
+    return tuple(counts)
 
 
 @dataclass(frozen=True)
 class FixedPolicy:
-    """Each sample's heads split in ``fractions``: the most salient exact, the next surrogate, the rest mean;
+    """Each sample's heads split in ``fractions`` (mean, surrogate, exact), or (mean, surrogate, exact, strided) in
+    `Mode` order: the most salient exact, the next strided, the next surrogate, the rest mean (the cost order);
     with ``order="random"`` by a random ranking instead: the random-assignment baseline.
 
     The random ranking is drawn afresh for every layer, every call and every sample of a batch, each from
@@ -239,7 +243,7 @@ class FixedPolicy:
     whose call counter starts at 0.
     """
 
-    fractions: tuple[float, float, float] = (0.5, 0.42, 0.08)
+    fractions: tuple[float, ...] = (0.5, 0.42, 0.08)
     order: str = "saliency"
     seed: int = 0
     name: ClassVar[str] = "fixed"
@@ -247,10 +251,12 @@ class FixedPolicy:
 
     def __post_init__(self) -> None:
         fractions = tuple(float(f) for f in self.fractions)
-        if len(fractions) != 3 or any(f < 0 or not math.isfinite(f) for f in fractions):
-            raise InputError(f"fractions must be three non-negative numbers (mean, surrogate, exact), got {self.fractions}")
+        if len(fractions) not in (3, 4) or any(f < 0 or not math.isfinite(f) for f in fractions):
+            raise InputError(f"fractions must be three or four non-negative numbers (mean, surrogate, exact[, strided]), "
+                             f"got {self.fractions}")
         if abs(sum(fractions) - 1.0) > 1e-6:
-            raise InputError(f"fractions (mean, surrogate, exact) must sum to 1, got {self.fractions} (sum {sum(fractions):.6g})")
+            raise InputError(f"fractions (mean, surrogate, exact[, strided]) must sum to 1, got {self.fractions} "
+                             f"(sum {sum(fractions):.6g})")
         object.__setattr__(self, "fractions", fractions)
         if self.order not in ("saliency", "random"):
             raise InputError(f"order must be 'saliency' or 'random', got {self.order!r}")
@@ -258,13 +264,14 @@ class FixedPolicy:
             raise InputError(f"seed must be >= 0, got {self.seed}")
 
     def assign(self, saliency: Tensor, layer: str = "") -> Tensor:
-        """Modes (B, H): the most salient heads of each sample exact, the next surrogate, the rest mean.
+        """Modes (B, H): the most salient heads of each sample exact, the next strided, the next surrogate, the rest
+        mean.
 
         Args:
             saliency: (B, H) saliencies (any units: only their order counts).
             layer: the layer's path; a part of the random ranking's seed.
         """
-        _, n_surrogate, n_exact = split_counts(saliency.shape[-1], self.fractions)
+        counts = split_counts(saliency.shape[-1], self.fractions)  # in Mode order
         if self.order == "random":
             call, where = next(self._calls), zlib.crc32(layer.encode())
             draws = [torch.rand(saliency.shape[-1], generator=torch.Generator().manual_seed(
@@ -272,8 +279,11 @@ class FixedPolicy:
             saliency = torch.stack(draws).to(saliency.device)  # (B, H)
         rank = saliency.argsort(dim=-1, descending=True).argsort(dim=-1)  # (B, H): 0 = most salient
         modes = torch.full_like(rank, MEAN)
-        modes[rank < n_exact + n_surrogate] = SURROGATE
-        modes[rank < n_exact] = EXACT
+        below = 0  # heads more salient than the current mode's
+        for mode in sorted(Mode, key=COST_RANK.__getitem__, reverse=True)[:-1]:  # exact, strided, surrogate
+            count = counts[mode] if mode < len(counts) else 0
+            modes[(rank >= below) & (rank < below + count)] = mode
+            below += count
         return modes
 
 
@@ -283,18 +293,25 @@ PROBED = ("mean", "surrogate", "strided")  # the cheap modes a probe estimates, 
 @dataclass(frozen=True)
 class ProbePolicy:
     """The measured criterion: each (sample, head) to the cheapest of the ``cheap`` modes whose error, estimated at
-    ``rows`` exact probe rows (`primeify.probe`), is at most ``budget``, else exact attention.
+    ``rows`` exact probe rows (`primeify.probe`), is at most the budget, else exact attention.
 
     The estimate is the rows' squared error through the head's slice of the output projection over their own
     projected energy, so a budget of 0.05 lets a mode change what the head adds to the layer by about 5 % (in
-    energy) on the rows probed. ``budget=None`` observes: every head exact, each layer's estimates recorded
+    energy) on the rows probed. ``observe=True``: every head exact, each layer's estimates recorded
     (``last_probe_errors``, (B, H, 3) in `PROBED` order) on the teacher's own hidden states, for calibrating a
     budget (`primeify.calibrate.calibrate_probe_budget`).
+
+    Args:
+        budget: an override of the layer's ``probe_budget``; None: the layer's (`PrimeAttention.set_probe_budget`).
+        rows: probe rows per head.
+        cheap: the cheap modes to choose among (`PROBED` names; without ``surrogate`` no router runs).
+        observe: estimate only, and run exact attention.
     """
 
     budget: float | None = None
-    rows: int = 64
-    cheap: tuple[str, ...] = ("mean", "surrogate")
+    rows: int = PrimeConfig.probe_rows
+    cheap: tuple[str, ...] = tuple(PrimeConfig.probe_modes.split("+"))
+    observe: bool = False
     name: ClassVar[str] = "probe"
 
     def __post_init__(self) -> None:
@@ -311,9 +328,16 @@ class ProbePolicy:
         """(B, H): the smallest estimated error (B, H, 3) among the policy's cheap modes."""
         return errors[..., [PROBED.index(m) for m in self.cheap]].amin(dim=-1)
 
-    def assign(self, errors: Tensor) -> Tensor:
-        """Modes (B, H) from estimated errors (B, H, 3) in `PROBED` order."""
-        budget = math.inf if self.budget is None else self.budget
+    def assign(self, errors: Tensor, budget: float | None = None) -> Tensor:
+        """Modes (B, H) from estimated errors (B, H, 3) in `PROBED` order.
+
+        Args:
+            errors: (B, H, 3) estimates (a mode not estimated is inf).
+            budget: the layer's, used where the policy has none of its own.
+        """
+        budget = self.budget if self.budget is not None else budget
+        if budget is None:
+            raise InputError("ProbePolicy(budget=None) has no budget of its own: pass the layer's, or give the policy one")
         modes = torch.full(errors.shape[:-1], int(EXACT), dtype=torch.long, device=errors.device)
         for mode in reversed(self.cheap):  # the cheapest mode under the budget is written last
             modes[errors[..., PROBED.index(mode)] <= budget] = int(Mode[mode.upper()])
@@ -358,7 +382,8 @@ class LayerPolicy:
 
 
 Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy, StaticPolicy, LayerPolicy]
-_POLICIES = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy)}
+_POLICIES: dict[str, type] = {p.name: p for p in (ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy)}
+_POLICIES["saliency"] = RoutedPolicy  # the paper's criterion by name, whatever the layer's own
 POLICY_NAMES = tuple(_POLICIES)
 
 
@@ -366,9 +391,11 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
     """Build a policy by name; its options are its dataclass fields.
 
     Args:
-        policy: a name of `POLICY_NAMES`, or a policy object (returned as it is).
-        config: the layer's build config: the routing's modes and the soft temperature unless given. Thresholds
-            are not taken from it: a policy without its own routes at the layer's (`PrimeAttention.set_thresholds`).
+        policy: a name of `POLICY_NAMES`, or a policy object (returned as it is). ``routed`` is the config's
+            criterion: `RoutedPolicy`, or `ProbePolicy` where ``config.criterion`` is ``"probe"``.
+        config: the layer's build config: the routing's modes, the soft temperature and the probe's rows and modes
+            unless given. Thresholds and budgets are not taken from it: a policy without its own routes at the
+            layer's (`PrimeAttention.set_thresholds`, `PrimeAttention.set_probe_budget`).
         **kwargs: fields of the policy's class (e.g. ``fractions`` of ``fixed``, ``tau_low`` to override the layer's).
     """
     if not isinstance(policy, str):
@@ -377,15 +404,18 @@ def make_policy(policy: "str | Policy", config: PrimeConfig | None = None, **kwa
         return policy
     if policy not in _POLICIES:
         raise InputError(f"unknown policy {policy!r}; allowed: {', '.join(POLICY_NAMES)}")
-    cls = _POLICIES[policy]
+    config = config or PrimeConfig()
+    cls = ProbePolicy if policy == "routed" and config.criterion == "probe" else _POLICIES[policy]
     allowed = [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(kwargs) - set(allowed))
     if unknown:
-        raise TypeError(f"policy {policy!r} takes {allowed}, got unknown {unknown}")
-    return cls(**{**_config_defaults(allowed, config or PrimeConfig()), **kwargs})
+        what = f"policy {policy!r}" + (" (criterion probe: a ProbePolicy)" if cls is not _POLICIES[policy] else "")
+        raise TypeError(f"{what} takes {allowed}, got unknown {unknown}")
+    return cls(**{**_config_defaults(allowed, config), **kwargs})
 
 
 def _config_defaults(fields: list[str], config: PrimeConfig) -> dict[str, Any]:
     """The values of a policy's ``fields`` that the build config decides (it never changes after wrapping)."""
-    defaults = {"modes": BINARY if config.routing == "binary" else THREE_MODES, "temperature": config.soft_temperature}
+    defaults = {"modes": BINARY if config.routing == "binary" else THREE_MODES, "temperature": config.soft_temperature,
+                "rows": config.probe_rows, "cheap": tuple(config.probe_modes.split("+"))}
     return {name: value for name, value in defaults.items() if name in fields}

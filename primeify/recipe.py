@@ -61,11 +61,12 @@ def _stage(epochs: int, lr: float) -> dict[str, Field]:
 
 # The recipe's own defaults where they differ from PrimeConfig's (which `wrap` uses as they are): a recipe
 # converts a real model, where exact attention is cheaper than routing below a length that depends on the
-# device (`primeify.gate` measures it where the artifact runs), and relative thresholds hold across sequence
-# lengths (README, "Routing across lengths").
-RECIPE_SURGERY_DEFAULTS = {"min_tokens": "auto", "saliency": "relative"}
+# device (`primeify.gate` measures it where the artifact runs), relative thresholds hold across sequence
+# lengths, and heads are chosen by the errors measured at probe rows, which the router's saliency does not
+# predict on models that compare views (docs/criteria.md).
+RECIPE_SURGERY_DEFAULTS = {"min_tokens": "auto", "saliency": "relative", "criterion": "probe"}
 _SURGERY_KEYS = ("router_hidden", "surrogate_hidden", "dropout", "targets", "min_tokens", "saliency", "routing", "query",
-                 "context", "residual", "surrogate", "key_stride")
+                 "context", "residual", "surrogate", "key_stride", "criterion", "probe_modes", "probe_rows")
 
 
 def surgery_schema() -> dict[str, Field]:
@@ -128,10 +129,13 @@ SCHEMA: dict[str, Any] = {
         },
     },
     "export": {
+        # the router's thresholds and the probe's budget: fixed below, or calibrated to exact_fraction on held-out
+        # samples (both are kept, so either criterion runs the artifact: `set_policy(model, "saliency")`)
         "thresholds": Field(str, "calibrate", choices=("fixed", "calibrate")),
         "tau_low": Field(float, PrimeConfig.tau_low, minimum=0.0),
         "tau_high": Field(float, PrimeConfig.tau_high, minimum=0.0),
-        "exact_fraction": Field(float, 0.08, minimum=0.0, maximum=1.0),
+        "probe_budget": Field(float, PrimeConfig.probe_budget, minimum=0.0),
+        "exact_fraction": Field(float, 0.25, minimum=0.0, maximum=1.0),
         "mean_fraction": Field(float, 0.5, minimum=0.0, maximum=1.0),
         # fidelity floors against the teacher, checked on the held-out samples after stage 2 (primeify calibrate)
         "max_auc_drop": Field(float, None, minimum=0.0, maximum=1.0, nullable=True),

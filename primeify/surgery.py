@@ -27,9 +27,9 @@ from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
 if TYPE_CHECKING:
     from primeify.adapters import Adapter
 
-__all__ = ["wrap", "unwrap", "set_policy", "temporary_policy", "apply_thresholds", "routing_report", "mode_counts",
-           "format_routing_report",
-           "prime_layers", "share_gate", "min_tokens_set_to", "replace_module", "check_not_merged", "MERGE_STATE"]
+__all__ = ["wrap", "unwrap", "set_policy", "temporary_policy", "apply_thresholds", "apply_probe_budget", "routing_report",
+           "mode_counts", "format_routing_report", "prime_layers", "share_gate", "min_tokens_set_to", "replace_module",
+           "check_not_merged", "MERGE_STATE"]
 
 
 @dataclass
@@ -150,12 +150,14 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 
 def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
-    """Switch every PrimeAttention layer to ``policy`` ("exact", "routed", "soft", "fixed", "static").
+    """Switch every PrimeAttention layer to ``policy`` (`POLICY_NAMES`, or "static").
 
-    ``routed`` and ``soft`` route at each layer's thresholds, also after a later `apply_thresholds`, unless
-    ``tau_low``/``tau_high`` override them; the soft temperature defaults to the layer's config; ``fixed`` takes
-    ``fractions=(mean, surrogate, exact)``; ``static`` runs each layer's static plan (`primeify.static`). All
-    layers are validated before any is switched.
+    ``routed`` is each layer's own criterion (`PrimeConfig.criterion`): the router's saliency (also by the name
+    ``saliency``) or the probe (``probe``). ``saliency`` and ``soft`` route at each layer's thresholds, also after
+    a later `apply_thresholds`, unless ``tau_low``/``tau_high`` override them; ``probe`` at each layer's budget
+    (`apply_probe_budget`) unless ``budget`` overrides it; the soft temperature, the probe's rows and modes default
+    to the layer's config; ``fixed`` takes ``fractions=(mean, surrogate, exact[, strided])``; ``static`` runs each
+    layer's static plan (`primeify.static`). All layers are validated before any is switched.
     """
     layers = prime_layers(model, required=True)
     if policy == "static":
@@ -188,6 +190,18 @@ def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Mo
         check_thresholds(tau_low, tau_high, layer.config.saliency)
     for layer in layers:
         layer.set_thresholds(tau_low, tau_high)
+    return model
+
+
+def apply_probe_budget(model: nn.Module, budget: float) -> nn.Module:
+    """Give every layer the probe budget ``budget``: what its ``probe`` policy (``routed`` under the probe criterion)
+    without a budget of its own routes at from the next forward on (`primeify.calibrate.calibrate_probe_budget`).
+
+    Raises:
+        ValueError: ``budget`` is not a number >= 0; no layer has changed (the first one refuses it).
+    """
+    for layer in prime_layers(model, required=True).values():
+        layer.set_probe_budget(budget)
     return model
 
 

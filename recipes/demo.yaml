@@ -10,6 +10,9 @@ surgery:
   dropout: 0.1
   min_tokens: 0
   saliency: relative  # thresholds in multiples of uniform attention: they hold at every view count
+  criterion: probe  # heads chosen by the errors measured at 16 exact rows per head
+  probe_modes: mean+strided
+  probe_rows: 16
 data:
   source: synthetic
   views: 8
@@ -32,5 +35,5 @@ distill:
     target: outputs
 export:
   thresholds: calibrate
-  exact_fraction: 0.08
+  exact_fraction: 0.25  # the probe budget and the router's thresholds both
   mean_fraction: 0.5

@@ -11,6 +11,7 @@ surgery:
   dropout: 0.1
   min_tokens: 0
   saliency: absolute
+  criterion: saliency  # the router's saliency decides, at the thresholds
   routing: three
 data:
   source: folder

@@ -1,7 +1,9 @@
-# Distil vggt-omega as the paper does (appendix: hidden 64, AdamW lr 1e-3, weight decay 1e-4, dropout 0.1,
-# cosine schedule, seed 67, 10 epochs), with thresholds in relative units calibrated on held-out scenes to
-# 8 % exact heads, so that they hold at every sequence length (the paper's absolute 0.01 / 0.2:
-# surgery.saliency=absolute export.thresholds=fixed). Point data.path at image folders of several scenes.
+# Convert vggt-omega: each global head, per input, to the cheapest of mean pooling and the strided mode (exact
+# softmax over every 4th patch key) whose error, measured at 16 exact probe rows, is under a budget, else
+# exact attention; the budget calibrated on held-out scenes to 25 % exact heads. The router and surrogate
+# are distilled as the paper does (appendix: hidden 64, AdamW lr 1e-3, weight decay 1e-4, dropout 0.1, cosine
+# schedule, seed 67, 10 epochs), so the paper's criterion runs the same artifact (set_policy(model,
+# "saliency"); the whole paper method: --recipe paper). Point data.path at image folders of several scenes.
 version: 1
 backbone: vggt-omega
 surgery:
@@ -10,6 +12,9 @@ surgery:
   dropout: 0.1
   min_tokens: auto  # below the crossover a routed layer runs exact: measured on the device that runs the artifact
   saliency: relative
+  criterion: probe  # heads chosen by measured errors
+  probe_modes: mean+strided
+  probe_rows: 16
 data:
   source: folder
   path: data/scenes
@@ -36,5 +41,5 @@ distill:
     train_exact_projections: false
 export:
   thresholds: calibrate
-  exact_fraction: 0.08
+  exact_fraction: 0.25
   mean_fraction: 0.5

@@ -28,7 +28,8 @@ def describe(adapter, model, images: torch.Tensor) -> tuple[dict, dict[str, torc
     tensors.update({f"modes.{p}": layer.last_modes.contiguous() for p, layer in layers.items()})
     tensors.update({f"weight.{p}.{n}": t.detach().contiguous() for p, layer in layers.items()
                     for n, t in layer.prime_parameters().items()})
-    state = {p: {"policy": repr(layer.policy), "thresholds": list(layer.thresholds), "min_tokens": layer.min_tokens,
+    state = {p: {"policy": repr(layer.policy), "thresholds": list(layer.thresholds), "probe_budget": layer.probe_budget,
+                 "min_tokens": layer.min_tokens,
                  "static_plan": None if layer.static_plan is None else list(layer.static_plan.modes),
                  "config": layer.config.to_dict()} for p, layer in layers.items()}
     return state, tensors

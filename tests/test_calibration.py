@@ -55,13 +55,14 @@ def test_stage2_trains_at_the_thresholds_that_are_exported(tmp_path, monkeypatch
     assert exported != (0.01, 0.2)  # calibrated, not the recipe's fixed pair
 
 
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory):
+@pytest.fixture(scope="module", params=["probe", "saliency"])
+def artifact(request, tmp_path_factory):
+    """An artifact of each criterion: calibration moves the probe's budget, or the router's thresholds."""
     from primeify.cli import main
 
     out = tmp_path_factory.mktemp("calibrate") / "art"
     fast = ["data.num_scenes=4", "data.val_samples=2", "data.views=3", "data.height=28", "data.width=28",
-            "distill.stage1.epochs=1", "distill.stage2.epochs=1"]
+            "distill.stage1.epochs=1", "distill.stage2.epochs=1", f"surgery.criterion={request.param}"]
     assert main(["convert", "--backbone", "pi3", "--out", str(out), *fast]) == 0
     return out
 
@@ -81,8 +82,12 @@ def test_calibrate_meets_an_exact_budget_and_writes_the_tradeoff(artifact, capsy
     assert record["reachable"] and record["chosen"]["mix"]["exact"] <= 0.25
     assert len(record["explored"]) >= 5  # the trade-off it explored
     saved = read_artifact(artifact)
-    assert saved.summary["calibration"]["chosen"]["tau_high"] == record["chosen"]["tau_high"]
-    assert {t["tau_high"] for t in saved.thresholds.values()} == {record["chosen"]["tau_high"]}
+    if saved.config.criterion == "probe":
+        assert saved.summary["probe_calibration"]["chosen"]["budget"] == record["chosen"]["budget"]
+        assert set(saved.probe_budget.values()) == {record["chosen"]["budget"]}
+    else:
+        assert saved.summary["calibration"]["chosen"]["tau_high"] == record["chosen"]["tau_high"]
+        assert {t["tau_high"] for t in saved.thresholds.values()} == {record["chosen"]["tau_high"]}
     # the cheapest point: no explored row with fewer exact heads met the budget and was passed over
     assert all(r["mix"]["exact"] >= record["chosen"]["mix"]["exact"] for r in record["explored"]
                if r["mix"]["exact"] <= 0.25)
@@ -114,7 +119,7 @@ def test_convert_meets_a_fidelity_floor_named_in_the_recipe(tmp_path):
     summary = convert("pi3", tmp_path / "run", overrides=fast, log=lambda line: None)
     record = summary["calibration"]
     assert record["reachable"] and record["chosen"]["abs_rel_vs_teacher"] <= 0.002
-    assert summary["thresholds"]["tau_high"] == record["chosen"]["tau_high"]
+    assert summary["probe_budget"]["budget"] == record["chosen"]["budget"]  # the probe criterion's knob
     cheaper = [r for r in record["explored"] if r["mix"]["exact"] < record["chosen"]["mix"]["exact"]]
     assert all(r["abs_rel_vs_teacher"] > 0.002 for r in cheaper)  # nothing cheaper met the floor
 
@@ -142,8 +147,10 @@ def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tm
     assert main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--samples", "1", "--views", "3",
                  "--merge", "0.5", "--merge-every", "2", "--json"]) == 0
     table = json.loads(capsys.readouterr().out)
-    assert table["rows"] == ["teacher", "prime", "measured", "random", "router+mean", "static", "merge", "prime+merge"]
-    assert table["views"]["3"]["teacher"]["cost"] == 1.0 and table["probe_budget"] >= 0
+    rival = {"probe": ["saliency"], "saliency": ["measured"]}[read_artifact(planned).config.criterion]
+    by_router = ["router+mean"] if rival == ["measured"] else []  # the router's own ablation, beside its criterion
+    assert table["rows"] == ["teacher", "prime", *rival, "random", *by_router, "static", "merge", "prime+merge"]
+    assert table["views"]["3"]["teacher"]["cost"] == 1.0 and table["rival"]["row"] == rival[0]
     assert table["merge"] == {"ratio": 0.5, "plan_every": 2} and table["views"]["3"]["merge"]["mix"]["exact"] == 1.0
     with pytest.raises(SystemExit) as exit_info:
         main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--policy", "static", "--merge", "0.5"])

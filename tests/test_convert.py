@@ -41,10 +41,13 @@ def test_the_demo_distils_the_shipped_trained_teacher_and_says_so(demo_run):
 def test_the_artifact_loads_back_into_a_fresh_teacher(demo_run):
     adapter = get_adapter("vggt")
     model = primeify.wrap(resolve_teacher(adapter)[0], artifact=demo_run)
-    assert all(layer.policy.name == "routed" for layer in primeify.prime_layers(model).values())
+    assert all(layer.policy.name == "probe" for layer in primeify.prime_layers(model).values())  # the demo's criterion
     meta = json.loads((demo_run / CONFIG_NAME).read_text())
     written = meta["thresholds"]["aggregator.global_blocks.0.attn"]["tau_high"]
     assert model.aggregator.global_blocks[0].attn.tau_high == written
+    budget = meta["probe_budget"]["aggregator.global_blocks.0.attn"]
+    summary = json.loads((demo_run / "summary.json").read_text())
+    assert model.aggregator.global_blocks[0].attn.probe_budget == budget == summary["probe_budget"]["budget"] > 0
     images = torch.rand(1, 2, 3, 28, 28)
     with torch.no_grad():
         out = adapter.forward(model, images)

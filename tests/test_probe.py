@@ -3,6 +3,7 @@ policy and its calibrated budget."""
 
 import math
 
+import pytest
 import torch
 from torch.testing import assert_close
 
@@ -79,7 +80,7 @@ def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changin
     layers = primeify.prime_layers(model).values()
     with torch.no_grad():
         exact = model(x)
-        primeify.set_policy(model, "probe")  # no budget: observe
+        primeify.set_policy(model, "probe", observe=True)
         assert torch.equal(model(x), exact)
         errors = [layer.last_probe_errors for layer in layers]
         assert all(e.shape == (2, layer.num_heads, 3) and (e >= 0).all() for e, layer in zip(errors, layers))
@@ -102,7 +103,7 @@ def test_a_calibrated_budget_sends_the_asked_share_of_heads_to_exact_attention()
     layers = list(primeify.prime_layers(model).values())
     exact = total = 0
     with torch.no_grad():
-        primeify.set_policy(model, "probe")
+        primeify.set_policy(model, "probe", observe=True)
         for x in batches:  # the estimates on the teacher's hidden states, against the budget
             model(x)
             for layer in layers:
@@ -112,3 +113,53 @@ def test_a_calibrated_budget_sends_the_asked_share_of_heads_to_exact_attention()
         model(batches[0])
     assert exact == round(0.25 * total) or abs(exact / total - 0.25) <= 1 / total
     assert any((layer.last_modes == EXACT).any() for layer in layers)
+
+
+def _probe_wrapped(**config):
+    from helpers import GLOBAL_TARGETS, TinyAlternating
+
+    import primeify
+
+    torch.manual_seed(0)
+    return primeify.wrap(TinyAlternating().eval(), "generic",
+                         config={"targets": GLOBAL_TARGETS, "criterion": "probe", **config})
+
+
+def test_routed_is_the_layer_s_criterion_at_its_own_budget_and_saliency_names_the_paper_s_router():
+    import primeify
+    from primeify.policy import EXACT, MEAN, ProbePolicy, RoutedPolicy
+
+    model, x = _probe_wrapped(probe_rows=5, probe_modes="mean+surrogate"), torch.randn(1, 2, 9, 32)
+    layers = list(primeify.prime_layers(model).values())
+    with torch.no_grad():
+        exact = model(x)
+        primeify.set_policy(model, "routed")
+        assert all(layer.policy == ProbePolicy(rows=5, cheap=("mean", "surrogate")) for layer in layers)
+        primeify.apply_probe_budget(model, 0.0)
+        assert_close(model(x), exact, rtol=1e-5, atol=1e-5)  # no cheap mode is free: every head exact
+        assert all((layer.last_modes == EXACT).all() for layer in layers)
+        primeify.apply_probe_budget(model, 1e9)  # the same policy object follows the layers' new budget
+        model(x)
+        assert all((layer.last_modes == MEAN).all() for layer in layers)
+        primeify.set_policy(model, "saliency")
+        assert all(isinstance(layer.policy, RoutedPolicy) for layer in layers)
+    with pytest.raises(ValueError, match="budget must be a number >= 0"):
+        primeify.apply_probe_budget(model, float("nan"))
+    assert all(layer.probe_budget == 1e9 for layer in layers)  # refused: nothing changed
+
+
+def test_the_probe_runs_no_router_unless_the_surrogate_is_among_its_modes(monkeypatch):
+    import primeify
+    from primeify.router import HeadRouter
+
+    calls = []
+    forward = HeadRouter.forward
+    monkeypatch.setattr(HeadRouter, "forward", lambda self, *a, **k: calls.append(1) or forward(self, *a, **k))
+    x = torch.randn(1, 2, 9, 32)
+    with torch.no_grad():
+        model = primeify.set_policy(_probe_wrapped(probe_modes="mean+strided"), "routed")
+        model(x)
+        assert calls == [] and all(layer.last_saliency is None for layer in primeify.prime_layers(model).values())
+        primeify.set_policy(model, "probe", cheap=("mean", "surrogate"))
+        model(x)
+        assert len(calls) == len(primeify.prime_layers(model))

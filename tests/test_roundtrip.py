@@ -32,12 +32,15 @@ TINY = ["data.num_scenes=2", "data.val_samples=2", "data.views=2", "data.height=
 
 # Conversions, each with the options it exercises (several per conversion keep the suite short).
 CONVERSIONS = {
-    "defaults": [],  # three modes, relative saliencies, thresholds calibrated to an exact share
-    "binary-absolute-fixed": ["surgery.routing=binary", "surgery.query=mean", "surgery.saliency=absolute",
-                              "export.thresholds=fixed", "export.tau_low=0.03", "export.tau_high=0.06"],
-    "tuned-mean-context": ["distill.stage2.train_exact_projections=true", "surgery.context=mean", "surgery.min_tokens=20"],
-    "no-residual": ["surgery.residual=false", "surgery.router_hidden=8", "surgery.key_stride=2"],
-    "linear-surrogate": ["surgery.surrogate=linear", "surgery.surrogate_hidden=8", "distill.stage2.mix=all"],
+    "defaults": [],  # the probe criterion over mean and strided heads, its budget calibrated to an exact share
+    "binary-absolute-fixed": ["surgery.criterion=saliency", "surgery.routing=binary", "surgery.query=mean",
+                              "surgery.saliency=absolute", "export.thresholds=fixed", "export.tau_low=0.03",
+                              "export.tau_high=0.06", "export.probe_budget=0.02"],
+    "tuned-mean-context": ["distill.stage2.train_exact_projections=true", "surgery.context=mean", "surgery.min_tokens=20",
+                           "surgery.criterion=saliency"],  # the paper's router, three modes
+    "no-residual": ["surgery.residual=false", "surgery.router_hidden=8", "surgery.key_stride=2", "surgery.probe_rows=5"],
+    "linear-surrogate": ["surgery.surrogate=linear", "surgery.surrogate_hidden=8", "distill.stage2.mix=all",
+                         "surgery.probe_modes=mean+surrogate+strided"],  # the probe may choose the surrogate
 }
 
 
@@ -63,6 +66,7 @@ CHANGES = {
     "strided-plan": _strided_plan,
     "runtime-min-tokens": lambda model: [layer.set_min_tokens(4096) for layer in primeify.prime_layers(model).values()],
     "applied-thresholds": lambda model: primeify.apply_thresholds(model, 0.5, 3.0),
+    "applied-probe-budget": lambda model: primeify.apply_probe_budget(model, 0.2),
     "per-layer-thresholds": _per_layer_thresholds,
 }
 
@@ -73,7 +77,8 @@ OPTION_CASES = {
     "surgery.routing": "binary-absolute-fixed", "surgery.query": "binary-absolute-fixed",
     "surgery.context": "tuned-mean-context", "surgery.residual": "no-residual", "surgery.surrogate": "linear-surrogate",
     "distill.stage2.train_exact_projections": "tuned-mean-context", "distill.stage2.mix": "linear-surrogate",
-    "surgery.key_stride": "no-residual",
+    "surgery.key_stride": "no-residual", "surgery.criterion": "binary-absolute-fixed", "surgery.probe_rows": "no-residual",
+    "surgery.probe_modes": "linear-surrogate", "export.probe_budget": "binary-absolute-fixed",
     "export.thresholds": "binary-absolute-fixed", "export.tau_low": "binary-absolute-fixed",
     "export.tau_high": "binary-absolute-fixed",
 }
@@ -88,7 +93,7 @@ NOT_IN_ARTIFACT = {
         for key in [f"distill.{key}"]),
 }
 # PrimeConfig fields the recipe does not name as surgery keys: every case compares the whole config.
-CONFIG_ONLY = {"tau_low", "tau_high", "soft_temperature", "tuned_projections", "check_finite", "seed"}
+CONFIG_ONLY = {"tau_low", "tau_high", "probe_budget", "soft_temperature", "tuned_projections", "check_finite", "seed"}
 
 
 def _flat(schema, prefix=""):

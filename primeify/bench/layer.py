@@ -19,7 +19,7 @@ from typing import Any, cast
 import torch
 
 from ..attention import PrimeAttention
-from ..policy import EXACT, MEAN, SURROGATE, FixedPolicy, StaticPolicy, split_counts
+from ..policy import FixedPolicy, Mode, StaticPolicy, split_counts
 from ..reference import ReferenceAttention, grid_positions
 from ..spec import AttentionSpec
 from .floor import FloorAttention
@@ -38,7 +38,7 @@ class LayerBenchResult:
     tokens: int
     dim: int
     heads: int
-    counts: tuple[int, int, int]  # heads per mode (mean, surrogate, exact)
+    counts: tuple[int, ...]  # heads per mode (mean, surrogate, exact[, strided])
     original_s: float | None = None
     prime_s: float | None = None
     floor_s: float | None = None  # FloorAttention at the fixed policy's exact-head count
@@ -78,7 +78,7 @@ def bench_layer(
     *,
     dim: int = 1024,
     heads: int = 16,
-    fractions: tuple[float, float, float] = (0.5, 0.42, 0.08),
+    fractions: tuple[float, ...] = (0.5, 0.42, 0.08),
     qk_norm: bool = False,
     rope: bool = False,
     warmup: int = 1,
@@ -99,7 +99,7 @@ def bench_layer(
         tokens: the sequence lengths to measure, in order.
         dim: model width C.
         heads: attention heads H.
-        fractions: the fixed policy's head fractions (mean, surrogate, exact).
+        fractions: the fixed policy's head fractions (mean, surrogate, exact[, strided]).
         qk_norm: per-head LayerNorm on q and k (as VGGT), in all three variants.
         rope: 2-D RoPE on q and k (as VGGT, Pi3), in all three variants.
         warmup: untimed calls of each variant first.
@@ -122,7 +122,7 @@ def bench_layer(
     variants: dict[str, torch.nn.Module] = {"original": base, "prime": prime, "floor": floor}
     if static or compile:
         fixed = copy.deepcopy(prime)  # the same weights, its own policy
-        fixed.policy = StaticPolicy((MEAN,) * counts[0] + (SURROGATE,) * counts[1] + (EXACT,) * counts[2])
+        fixed.policy = StaticPolicy(sum(((Mode(m),) * n for m, n in enumerate(counts)), ()))  # counts in Mode order
         if static:
             variants["static"] = fixed
         if compile:

@@ -188,7 +188,7 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     bench.add_argument("--artifact", help="trained artifact from `primeify convert` (routed policy)")
     bench.add_argument("--size", help="a published configuration with random weights, for speed without a checkpoint: "
                        "full (every backbone's flagship) or another of the backbone's sizes; needs --fractions")
-    bench.add_argument("--fractions", type=lambda t: floats(t, 3), help="force the routing mix mean,surrogate,exact")
+    bench.add_argument("--fractions", type=floats, help="force the routing mix mean,surrogate,exact[,strided]")
     bench.add_argument("--frames", type=ints, default=[2, 4, 8], help="comma-separated frame counts")
     bench.add_argument("--height", type=int)
     bench.add_argument("--width", type=int)
@@ -226,8 +226,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     layer.add_argument("--tokens", type=ints, default=[2048, 8192], help="comma-separated token counts")
     layer.add_argument("--dim", type=int, default=1024)
     layer.add_argument("--heads", type=int, default=16)
-    layer.add_argument("--fractions", type=lambda t: floats(t, 3), default=(0.5, 0.42, 0.08),
-                       help="head fractions mean,surrogate,exact")
+    layer.add_argument("--fractions", type=floats, default=(0.5, 0.42, 0.08),
+                       help="head fractions mean,surrogate,exact[,strided]")
     layer.add_argument("--qk-norm", action="store_true", help="per-head LayerNorm on q and k (as VGGT)")
     layer.add_argument("--rope", action="store_true", help="2-D RoPE on q and k (as VGGT, Pi3)")
     layer.add_argument("--warmup", type=int, default=1, help="untimed calls of each variant per token count")

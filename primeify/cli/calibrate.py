@@ -1,4 +1,4 @@
-"""`primeify calibrate`: an artifact's thresholds for a target (`primeify.calibrate`)."""
+"""`primeify calibrate`: an artifact's probe budget or thresholds for a target (`primeify.calibrate`)."""
 
 from __future__ import annotations
 
@@ -77,8 +77,8 @@ def _held_out_exact_share(artifact: str) -> float:
 
 def run(args: argparse.Namespace) -> int:
     from .. import wrap
-    from ..calibrate import choose, explore, format_tradeoff, parse_targets
-    from ..export import write_thresholds
+    from ..calibrate import apply_point, choose, explore, format_tradeoff, parse_targets
+    from ..export import write_probe_budget, write_thresholds
 
     if not args.target and not args.static:
         raise UsageError("give --target KEY=VALUE (thresholds for a target), --static (a static plan), or both")
@@ -107,22 +107,27 @@ def run(args: argparse.Namespace) -> int:
               f"{chosen['mix']['exact']:.3f}, AUC@30 vs teacher {chosen['auc_vs_teacher']:.4f}, AbsRel vs teacher "
               f"{chosen['abs_rel_vs_teacher']:.4f}; the artifact was left unchanged (loosen a target)", file=sys.stderr)
         return 1
-    write_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
+    if "budget" in chosen:  # the probe criterion: its budget is the knob
+        write_probe_budget(args.artifact, chosen["budget"], record)
+        written = f"probe budget {chosen['budget']:.4g}"
+    else:
+        write_thresholds(args.artifact, chosen["tau_low"], chosen["tau_high"], record)
+        written = f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g}"
     if not args.json:
-        print(f"thresholds tau_low {chosen['tau_low']:.4g}, tau_high {chosen['tau_high']:.4g} written to {args.artifact}")
-    if args.static:  # at the thresholds just chosen
-        from .. import apply_thresholds
-
-        apply_thresholds(model, chosen["tau_low"], chosen["tau_high"])
+        print(f"{written} written to {args.artifact}")
+    if args.static:  # at the routing just chosen
+        apply_point(model, chosen)
         return _static_plan(args, adapter, model, teacher)
     return 0
 
 
 def add_parser(commands: Any, backbones: list[str]) -> None:
-    calibrate = commands.add_parser("calibrate", help="choose an artifact's thresholds for a target: exact-head budget "
-                                    "or fidelity floor", description="Explore exact-head shares on the teacher's hidden "
-                                    "states, check each on the routed model, and write the cheapest point meeting every "
-                                    "--target into the artifact (an unreachable target leaves it unchanged, exit 1).")
+    calibrate = commands.add_parser("calibrate", help="choose an artifact's probe budget (or thresholds) for a target: "
+                                    "exact-head budget or fidelity floor", description="Explore exact-head shares on the "
+                                    "teacher's hidden states, check each on the routed model, and write the cheapest point "
+                                    "meeting every --target into the artifact: the probe's budget under the probe "
+                                    "criterion, else the router's thresholds (an unreachable target leaves it unchanged, "
+                                    "exit 1).")
     model_arguments(calibrate, backbones, "local checkpoint or teacher folder (default: the teacher the artifact came from)")
     calibrate.add_argument("--artifact", required=True, help="artifact folder from `primeify convert`")
     calibrate.add_argument("--target", action="append", metavar="KEY=VALUE",

@@ -22,14 +22,11 @@ class UsageError(InputError):
     """Bad arguments: exit code 2, with argparse's usage line."""
 
 
-def floats(text: str, count: int | None = None) -> tuple[float, ...]:
+def floats(text: str) -> tuple[float, ...]:
     try:
-        values = tuple(float(v) for v in text.split(","))
+        return tuple(float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if count is not None and len(values) != count:
-        raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
-    return values
 
 
 def ints(text: str) -> list[int]:

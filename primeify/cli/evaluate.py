@@ -42,18 +42,16 @@ def _eval_teacher(args: argparse.Namespace, adapter: Adapter) -> int:
     return 0
 
 
-def _probe_budget(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) -> float:
-    """The measured criterion's budget at the artifact's held-out exact share, calibrated on scenes of another seed
-    than the table's (so the ``measured`` row costs what routing did, and is scored on scenes it never saw)."""
+def _rival(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) -> dict[str, Any]:
+    """The other criterion's row at Prime's cost, calibrated on scenes of another seed than the table's (so it is
+    scored on scenes it never saw), at the first view count."""
     import copy
 
-    from ..calibrate import calibrate_probe_budget
-    from ..export import read_artifact
+    from ..evaluate.table import equal_cost_rival
 
     at = copy.copy(args)
     at.seed, at.views = args.seed + 1, (args.views or [4])[0]
-    images = [s["images"][None] for s in samples_for_args(at, adapter, teacher)]
-    return calibrate_probe_budget(model, adapter.forward, images, read_artifact(args.artifact).mix[2])
+    return equal_cost_rival(adapter, model, [s["images"][None].to(args.device) for s in samples_for_args(at, adapter, teacher)])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             return [with_matching_truth(sample) for sample in samples_for_args(args, adapter, teacher)]
 
         table = fidelity_table(adapter, model, views, samples_for, device=args.device, merge=args.merge,
-                               merge_every=args.merge_every, probe_budget=_probe_budget(args, adapter, model, teacher))
+                               merge_every=args.merge_every, rival=_rival(args, adapter, model, teacher))
         table.update(backbone=args.backbone, artifact=str(args.artifact), teacher=teacher["description"])
         print(json.dumps(table, indent=2) if args.json else f"teacher: {teacher['description']}; {args.samples} samples "
               f"per view count\n" + format_fidelity_table(table))

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from ..compare import add_counts, heads_per_mode, output_errors, run_under
-from ..cost import routing_cost
+from ..cost import layer_cost
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
@@ -85,9 +85,7 @@ def evaluate(adapter: Adapter, model: nn.Module, samples: Iterable[dict[str, Any
     total = max(1, sum(heads.values()))
     shares = {k: v / total for k, v in heads.items()}
     layer = next(iter(prime_layers(model).values()))
-    cost = routing_cost(shares, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
-                        surrogate_hidden=layer.config.surrogate_hidden, decision="router" if policy == "routed" else "none",
-                        key_stride=layer.config.key_stride)
+    cost = layer_cost(layer, shares, tokens, "routed" if policy == "routed" else "none")
     return {
         "samples": len(output_rows),
         "routing": {"policy": policy, "mix": shares, "layers": mix, "cost": cost, "tokens": tokens},

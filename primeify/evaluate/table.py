@@ -1,25 +1,27 @@
-"""The fidelity table: teacher, Prime and two baselines at the same exact-head share, per view count.
+"""The fidelity table: teacher, Prime and its baselines at equal cost, per view count.
 
 Rows per view count, on the same samples:
 
 - ``teacher``: the wrapped model under the ``exact`` policy (the original function);
-- ``prime``: the ``routed`` policy with the artifact's thresholds (the paper's criterion, the router's saliency);
-- ``measured`` with a ``probe_budget``: the measured criterion (``probe``, `primeify.policy.ProbePolicy`): each
-  head to the cheapest mode whose error, estimated from a few exact attention rows, is under the budget;
+- ``prime``: the ``routed`` policy, the artifact's own criterion (`PrimeConfig.criterion`) at its budget or
+  thresholds;
+- the other criterion at the same cost (`equal_cost_rival`, calibrated on other scenes than the table's):
+  ``saliency`` (the paper's router at thresholds) beside a probe artifact, ``measured`` (the probe,
+  `primeify.policy.ProbePolicy`) beside a saliency one;
 - ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``), drawn
   afresh for every layer and sample;
-- ``router+mean``: Prime's routers and thresholds, but every surrogate head mean-pooled instead
-  (binary routing): the same exact heads, no surrogate;
-- ``static`` where every layer has a static plan (`primeify.static`): the plan instead of the router;
+- ``router+mean`` beside a saliency artifact: Prime's routers and thresholds, but every surrogate head
+  mean-pooled instead (binary routing): the same exact heads, no surrogate;
+- ``static`` where every layer has a static plan (`primeify.static`): the plan instead of the criterion;
 - with ``merge`` (a ratio): ``merge``, token merging (`primeify.merging`) around the original attention,
   and ``prime+merge``, merging before Prime's routing.
 
 Columns: the routing mix and its ``cost``, the attention FLOPs of the global layers as a fraction of exact
-attention's, routing overhead included (`primeify.cost`); against ground truth depth AbsRel (sequence-aligned), pose AUC@30 and
-Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
+attention's, routing overhead included (`primeify.cost`); against ground truth depth AbsRel (sequence-aligned),
+pose AUC@30 and Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
 predictions as truth, and the cosine similarity of the wrapped layers' outputs (per layer in
-``layer_cosines``, their mean in ``layer_cosine``). Point clouds
-are scored on every ``point_stride``-th pixel in each direction to bound the nearest-neighbour cost.
+``layer_cosines``, their mean in ``layer_cosine``). Point clouds are scored on every ``point_stride``-th pixel
+in each direction to bound the nearest-neighbour cost.
 """
 
 from __future__ import annotations
@@ -30,10 +32,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import Pass, heads_per_mode, run_under
-from ..cost import routing_cost
+from ..compare import Pass, add_counts, heads_per_mode, run_under
+from ..cost import layer_cost
 from ..merging import merge_tokens, unmerge_tokens
-from ..policy import BINARY, MODE_NAMES, THREE_MODES
+from ..policy import BINARY, MODE_NAMES
 from ..surgery import prime_layers
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
@@ -41,9 +43,10 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..attention import PrimeAttention
 
-__all__ = ["ROWS", "fidelity_table", "format_fidelity_table", "geometry_against", "first_sample"]
+__all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "format_fidelity_table", "geometry_against", "first_sample"]
 
-ROWS = ("teacher", "prime", "measured", "random", "router+mean", "static", "merge", "prime+merge")  # in this order, where present
+ROWS = ("teacher", "prime", "saliency", "measured", "random", "router+mean", "static", "merge", "prime+merge")  # where present
+RIVALS = {"probe": ("saliency", "saliency"), "saliency": ("measured", "probe")}  # criterion: (its rival's row, policy)
 
 
 def geometry_against(pred: dict[str, Tensor], depth: Tensor, extrinsics: Tensor, points: Tensor, valid: Tensor,
@@ -62,18 +65,19 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, merge: float | None,
-            merge_every: int, sample: int, probe_budget: float | None) -> dict[str, Pass]:
+            merge_every: int, sample: int, rival: dict[str, Any] | None) -> dict[str, Pass]:
     """Every row's forward of the ``sample``-th sample (the seed of its random heads: drawn afresh per sample)."""
     runs = {"teacher": run_under(adapter.forward, model, images, "exact"),
             "prime": run_under(adapter.forward, model, images, "routed")}
-    if probe_budget is not None:
-        runs["measured"] = run_under(adapter.forward, model, images, "probe", budget=probe_budget)
+    if rival is not None:
+        runs[rival["row"]] = run_under(adapter.forward, model, images, rival["policy"], **rival["options"])
     heads = heads_per_mode(runs["prime"].modes)
     total = sum(heads.values())
-    fractions = tuple(heads[m] / total for m in THREE_MODES)  # routing chooses among the paper's three
+    fractions = tuple(heads[m] / total for m in MODE_NAMES)  # Mode order: mean, surrogate, exact, strided
     runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random",
                                 seed=sample)
-    runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
+    if _criterion(model) == "saliency":
+        runs["router+mean"] = run_under(adapter.forward, model, images, "routed", modes=BINARY)  # own thresholds
     if static:
         runs["static"] = run_under(adapter.forward, model, images, "static")
     if merge is not None:
@@ -86,18 +90,61 @@ def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, me
     return runs
 
 
+def _criterion(model: nn.Module) -> str:
+    return next(iter(prime_layers(model).values())).config.criterion
+
+
+def _mix_cost(adapter: Adapter, model: nn.Module, batches: Sequence[Tensor], policy: str, decision: str,
+              **options: Any) -> float:
+    """The cost of ``policy`` on ``batches`` (one length): its mix there, priced by `layer_cost`."""
+    totals: dict[str, dict[str, int]] = {}
+    for images in batches:
+        add_counts(totals, run_under(adapter.forward, model, images, policy, **options).modes)
+    H, W = batches[0].shape[-2:]
+    tokens = batches[0].shape[1] * adapter.tokens_per_frame(H, W)
+    return layer_cost(next(iter(prime_layers(model).values())), _shares(heads_per_mode(totals)), tokens, decision)
+
+
+@torch.no_grad()
+def equal_cost_rival(adapter: Adapter, model: nn.Module, batches: Sequence[Tensor],
+                     candidates: Sequence[float] = tuple(i / 50 for i in range(26))) -> dict[str, Any]:
+    """The other criterion's routing at the cost Prime's has on ``batches`` (samples of one length, not the table's):
+    of its budgets (or thresholds) sending each candidate exact share of the teacher's own heads to exact attention,
+    the one whose cost there is closest. Returns the rival's ``row``, ``policy`` and ``options``, its ``cost`` and
+    Prime's (``prime_cost``)."""
+    from ..calibrate import budget_for, collect_probe_errors, collect_saliencies, thresholds_for
+
+    row, policy = RIVALS[_criterion(model)]
+    target = _mix_cost(adapter, model, batches, "routed", "routed")
+    if policy == "probe":
+        errors = collect_probe_errors(model, adapter.forward, batches)
+        points = [{"budget": budget_for(errors, e)} for e in candidates]
+        decision = "probe"
+    else:
+        found = collect_saliencies(model, adapter.forward, batches)
+        units = next(iter(prime_layers(model).values())).config.saliency
+        points = [dict(zip(("tau_low", "tau_high"), thresholds_for(found, e, 0.5, units))) for e in candidates]
+        decision = "router"
+    costs = [_mix_cost(adapter, model, batches, policy, decision, **point) for point in points]
+    best = min(range(len(points)), key=lambda i: abs(costs[i] - target))
+    return {"row": row, "policy": policy, "options": points[best], "cost": costs[best], "prime_cost": target}
+
+
 @torch.no_grad()
 def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
                    point_stride: int = 4, device: str = "cpu", merge: float | None = None,
-                   merge_every: int = 1, probe_budget: float | None = None) -> dict[str, Any]:
+                   merge_every: int = 1, rival: dict[str, Any] | None = None) -> dict[str, Any]:
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
     (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known).
-    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan; ``probe_budget``
-    the ``measured`` row at that budget (`primeify.calibrate.calibrate_probe_budget`)."""
+    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan; ``rival`` the other
+    criterion's row (`equal_cost_rival`)."""
     layers = prime_layers(model)
     static = all(layer.static_plan is not None for layer in layers.values())
-    names = [n for n in ROWS if (n != "static" or static) and (n not in ("merge", "prime+merge") or merge is not None)
-             and (n != "measured" or probe_budget is not None)]
+    present = {"static": static, "merge": merge is not None, "prime+merge": merge is not None,
+               "router+mean": _criterion(model) == "saliency", "saliency": False, "measured": False}
+    if rival is not None:
+        present[rival["row"]] = True
+    names = [n for n in ROWS if present.get(n, True)]
     table: dict[str, Any] = {}
     for count in views:
         samples = samples_for(count)
@@ -110,7 +157,7 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
             tokens = images.shape[1] * adapter.tokens_per_frame(H, W)
-            runs = _passes(adapter, model, images, static, merge, merge_every, index, probe_budget)
+            runs = _passes(adapter, model, images, static, merge, merge_every, index, rival)
             geometry = {name: first_sample(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
@@ -135,19 +182,20 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
                                     "layer_cosines": _mean(rows[name]["per_layer"])}
                              for name in names}
         table[str(count)]["samples"] = len(samples)
-    return {"views": table, "point_stride": point_stride, "rows": names, "probe_budget": probe_budget,
+    return {"views": table, "point_stride": point_stride, "rows": names,
+            "rival": None if rival is None else {k: rival[k] for k in ("row", "options", "cost", "prime_cost")},
             **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
 
 
 def _cost(row: str, mix: dict[str, float], tokens: int, layer: PrimeAttention) -> float:
-    """The row's attention FLOPs over exact attention's (`primeify.cost`): the router decides for ``prime`` and
-    ``router+mean``, the probe rows for ``measured``; the teacher is exact attention itself."""
+    """The row's attention FLOPs over exact attention's (`primeify.cost.layer_cost`): the artifact's criterion
+    decides for ``prime`` (and ``prime+merge``), the rival's for its row, the router for ``router+mean``; nothing for
+    a static plan or random heads; the teacher is exact attention itself."""
     if row == "teacher":
         return 1.0
-    decision = "router" if row in ("prime", "router+mean", "prime+merge") else "probe" if row == "measured" else "none"
-    return routing_cost(mix, tokens, layer.router.head_dim, router_hidden=layer.config.router_hidden,
-                        surrogate_hidden=layer.config.surrogate_hidden, decision=decision,
-                        key_stride=layer.config.key_stride)
+    decisions = {"prime": "routed", "prime+merge": "routed", "router+mean": "router", "saliency": "router",
+                 "measured": "probe"}
+    return layer_cost(layer, mix, tokens, decisions.get(row, "none"))
 
 
 def first_sample(outputs: dict[str, Tensor]) -> dict[str, Tensor]:

@@ -29,9 +29,35 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
         rows["prime"]["layer_cosine"])
     assert "router+mean" in format_fidelity_table(table)
     assert rows["prime"]["cost"] > 0 and rows["teacher"]["cost"] == 1.0  # at 27 tokens routing costs more than exact
+    rival = {"row": "measured", "policy": "probe", "options": {"budget": float("inf")}, "cost": 0.0, "prime_cost": 0.0}
     free = fidelity_table(adapter, model, [3], lambda views: [SyntheticScenes(1, views, 28, 28, seed=9)[0]],
-                          probe_budget=float("inf"))["views"]["3"]["measured"]
+                          rival=rival)["views"]["3"]["measured"]
     assert free["mix"]["mean"] == 1.0 and free["cost"] > 0  # nothing exact: only the decision costs
+
+
+def test_the_rival_criterion_is_calibrated_to_prime_s_cost():
+    from primeify.evaluate.table import equal_cost_rival
+
+    adapter = get_adapter("pi3")
+    model = primeify.wrap(adapter.tiny_model(), config={"criterion": "probe", "probe_budget": 0.05})
+    for seed, layer in enumerate(primeify.prime_layers(model).values()):
+        randomize_(layer.router, seed)
+    samples = [SyntheticScenes(2, 3, 28, 28, seed=9)[i] for i in range(2)]
+    batches = [s["images"][None] for s in samples]
+    candidates = (0.0, 0.5, 1.0)
+    rival = equal_cost_rival(adapter, model, batches, candidates)
+    assert rival["row"] == "saliency" and set(rival["options"]) == {"tau_low", "tau_high"}
+    # each candidate alone gives its own cost: the rival's is the one closest to Prime's
+    costs = []
+    for e in candidates:
+        point = equal_cost_rival(adapter, model, batches, (e,))
+        costs.append(point["cost"])
+    assert rival["cost"] in costs and all(abs(rival["cost"] - rival["prime_cost"]) <= abs(c - rival["prime_cost"]) + 1e-12
+                                          for c in costs)
+    rows = fidelity_table(adapter, model, [3], lambda views: samples, rival=rival)["views"]["3"]
+    assert rows["prime"]["cost"] == pytest.approx(rival["prime_cost"]) and rows["saliency"]["cost"] == pytest.approx(
+        rival["cost"])
+    assert "router+mean" not in rows  # the router's own ablation only beside its criterion
 
 
 def test_merging_rows_at_ratio_zero_are_the_teacher_and_prime_and_the_static_row_follows_its_plan():
