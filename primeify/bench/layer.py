@@ -6,6 +6,10 @@ the exact heads only, and the output projection. The gap between the Prime layer
 primeify's own overhead (router, surrogate, mean pooling, gathers and merge); the gap between the original
 and the floor is what routing can win. Over a sweep of token counts the floor grows linearly plus the exact
 heads' quadratic share, the original quadratically with every head: `loglog_slopes` says which one Prime follows.
+
+With ``probe`` the measured criterion gets its own column: the layer under `ProbePolicy` (its default rows and
+modes, mean pooling and the strided mode), its budget set on each row's input to the fixed mix's exact share,
+so its time includes the probe rows' cost and its mix (``probe_counts``) is what the probe chose.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from typing import Any, cast
 import torch
 
 from ..attention import PrimeAttention
-from ..policy import FixedPolicy, Mode, StaticPolicy, split_counts
+from ..calibrate import budget_for
+from ..policy import FixedPolicy, Mode, ProbePolicy, StaticPolicy, split_counts
 from ..reference import ReferenceAttention, grid_positions
 from ..spec import AttentionSpec
 from .floor import FloorAttention
@@ -45,6 +50,8 @@ class LayerBenchResult:
     error: str | None = None  # e.g. out of memory: no timings
     static_s: float | None = None  # the same mix as a static plan (with ``static``)
     compiled_s: float | None = None  # that static layer under torch.compile (with ``compile``)
+    probe_s: float | None = None  # the layer under the probe criterion at the same exact share (with ``probe``)
+    probe_counts: tuple[int, ...] | None = None  # heads per mode (Mode order) the probe chose
 
     @property
     def speedup(self) -> float | None:
@@ -68,9 +75,13 @@ class LayerBenchResult:
     def compiled_over_floor(self) -> float | None:
         return ratio(self.compiled_s, self.floor_s)
 
+    @property
+    def probe_speedup(self) -> float | None:
+        return ratio(self.original_s, self.probe_s)
+
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "speedup": self.speedup, "prime_over_floor": self.over_floor,
-                "floor_speedup": self.floor_speedup}
+                "floor_speedup": self.floor_speedup, "probe_speedup": self.probe_speedup}
 
 
 def bench_layer(
@@ -88,6 +99,7 @@ def bench_layer(
     seed: int = 0,
     static: bool = False,
     compile: bool = False,
+    probe: bool = False,
     log: Callable[[LayerBenchResult], None] | None = None,
 ) -> list[LayerBenchResult]:
     """Time one layer at each token count three ways in the same run (median after warm-up, round-robin).
@@ -110,6 +122,8 @@ def bench_layer(
         static: also time the mix as a static plan (`StaticPolicy`: no routing decision).
         compile: also time that static layer under ``torch.compile`` (one graph without RoPE, whose tables are sized
             from the positions; compiled once per token count, before the timed calls).
+        probe: also time the layer under the probe criterion, its budget set on each row's input to the same exact
+            share (the probe's observing pass untimed).
         log: called with each row as soon as it is measured.
     """
     torch.manual_seed(seed)
@@ -127,6 +141,9 @@ def bench_layer(
             variants["static"] = fixed
         if compile:
             variants["compiled"] = cast(torch.nn.Module, torch.compile(fixed, fullgraph=not rope))
+    measured = copy.deepcopy(prime) if probe else None  # the same weights, the probe's policy
+    if measured is not None:
+        variants["probe"] = measured
     rows = []
     for n in tokens:
         row = LayerBenchResult(n, dim, heads, counts)
@@ -135,10 +152,14 @@ def bench_layer(
             with torch.inference_mode():
                 if compile:
                     variants["compiled"](x, pos=pos)  # compiles for this length, untimed
+                if measured is not None:
+                    _set_probe_budget(measured, x, pos, counts[2] / heads)
                 times = median_times({name: _call(module, x, pos) for name, module in variants.items()},
                                      warmup=warmup, repeats=repeats, device=device)
             row.original_s, row.prime_s, row.floor_s = (times[name] for name in VARIANTS)
-            row.static_s, row.compiled_s = times.get("static"), times.get("compiled")
+            row.static_s, row.compiled_s, row.probe_s = times.get("static"), times.get("compiled"), times.get("probe")
+            if measured is not None and measured.last_modes is not None:
+                row.probe_counts = tuple(torch.bincount(measured.last_modes.flatten(), minlength=len(Mode)).tolist())
         except Exception as exc:  # noqa: BLE001 - an out-of-memory row is reported, the others kept
             if not _is_oom(exc):
                 raise
@@ -149,6 +170,14 @@ def bench_layer(
         if log is not None:
             log(row)
     return rows
+
+
+def _set_probe_budget(layer: PrimeAttention, x: torch.Tensor, pos: torch.Tensor | None, exact_share: float) -> None:
+    """Give ``layer`` the probe policy whose budget sends ``exact_share`` of its heads on ``x`` to exact attention."""
+    layer.policy = ProbePolicy(observe=True)
+    layer(x, pos=pos)
+    errors = cast(ProbePolicy, layer.policy).best_error(cast(torch.Tensor, layer.last_probe_errors)).flatten().float()
+    layer.policy = ProbePolicy(budget=budget_for(errors.sort().values.cpu(), exact_share))
 
 
 def _inputs(tokens: int, dim: int, rope: bool, device: str, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -185,17 +214,21 @@ def _cell(value: float | None, width: int, spec: str, unit: str = "") -> str:
 
 
 def format_layer_bench(results: list[LayerBenchResult], header: bool = True, static: bool = False,
-                       compiled: bool = False) -> str:
-    """The sweep as a table; ``static`` / ``compiled`` add the static plan's columns (seconds and over the floor)."""
+                       compiled: bool = False, probe: bool = False) -> str:
+    """The sweep as a table; ``static`` / ``compiled`` add the static plan's columns (seconds and over the floor),
+    ``probe`` the probe criterion's (its mix m/s/e/strided, seconds and speedup)."""
     extra = (f" {'static s':>9} {'static/floor':>13}" if static else "") + (
-        f" {'compiled s':>11} {'compiled/floor':>15}" if compiled else "")
+        f" {'compiled s':>11} {'compiled/floor':>15}" if compiled else "") + (
+        f" {'probe m/s/e/st':>15} {'probe s':>9} {'probe speedup':>14}" if probe else "")
     title = (f"{'tokens':>7} {'heads m/s/e':>12} {'original s':>11} {'prime s':>9} {'floor s':>9} "
              f"{'speedup':>8} {'prime/floor':>12} {'floor speedup':>14}{extra}  note")
     lines = [title, "-" * len(title)] if header else []
     for r in results:
         mix = "/".join(map(str, r.counts))
         cells = (f" {_cell(r.static_s, 9, '.4f')} {_cell(r.static_over_floor, 13, '.2f', 'x')}" if static else "") + (
-            f" {_cell(r.compiled_s, 11, '.4f')} {_cell(r.compiled_over_floor, 15, '.2f', 'x')}" if compiled else "")
+            f" {_cell(r.compiled_s, 11, '.4f')} {_cell(r.compiled_over_floor, 15, '.2f', 'x')}" if compiled else "") + (
+            f" {'/'.join(map(str, r.probe_counts or ())) or '-':>15} {_cell(r.probe_s, 9, '.4f')} "
+            f"{_cell(r.probe_speedup, 14, '.2f', 'x')}" if probe else "")
         lines.append(f"{r.tokens:>7} {mix:>12} {_cell(r.original_s, 11, '.4f')} {_cell(r.prime_s, 9, '.4f')} "
                      f"{_cell(r.floor_s, 9, '.4f')} {_cell(r.speedup, 8, '.2f', 'x')} "
                      f"{_cell(r.over_floor, 12, '.2f', 'x')} {_cell(r.floor_speedup, 14, '.2f', 'x')}{cells}"

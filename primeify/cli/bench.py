@@ -152,12 +152,12 @@ def run_layer(args: argparse.Namespace) -> int:
 
         pyplot()  # without matplotlib, fail now rather than after the sweep
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
-    columns = {"static": args.static, "compiled": args.compile}
+    columns = {"static": args.static, "compiled": args.compile, "probe": args.probe}
     if not args.json:
         print(format_layer_bench([], **columns), flush=True)
     results = bench_layer(args.tokens, dim=args.dim, heads=args.heads, fractions=args.fractions, qk_norm=args.qk_norm,
                           rope=args.rope, warmup=args.warmup, repeats=args.repeats, device=args.device, dtype=dtype,
-                          static=args.static, compile=args.compile,
+                          static=args.static, compile=args.compile, probe=args.probe,
                           log=None if args.json else (lambda r: print(format_layer_bench([r], header=False, **columns),
                                                                       flush=True)))
     point, slopes = crossover(results), loglog_slopes(results)
@@ -237,6 +237,8 @@ def add_parser(commands: Any, backbones: list[str]) -> None:
     layer.add_argument("--compile", action="store_true",
                        help="also time that static layer under torch.compile (one graph without --rope; compiled per "
                        "token count before the timed calls)")
+    layer.add_argument("--probe", action="store_true", help="also time the probe criterion (mean pooling and the strided "
+                       "mode, its budget set per token count to the same exact share): its rows' cost included")
     layer.add_argument("--device", default="cpu")
     layer.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     layer.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -80,6 +80,17 @@ def test_a_sweep_has_a_row_per_token_count_with_the_fixed_mix(monkeypatch):
     assert floors == [2, 2]
 
 
+def test_the_probe_column_runs_the_probe_criterion_at_the_fixed_mix_s_exact_share():
+    from primeify.policy import STRIDED
+
+    rows = bench_layer([64, 128], dim=32, heads=8, fractions=(0.5, 0.25, 0.25), warmup=0, repeats=1, probe=True)
+    for r in rows:
+        assert r.probe_s > 0 and sum(r.probe_counts) == 8 and r.probe_counts[EXACT] == 2  # 25 % of 8 heads
+        assert r.probe_counts[SURROGATE] == 0 and r.probe_counts[MEAN] + r.probe_counts[STRIDED] == 6  # its modes
+        assert r.to_dict()["probe_speedup"] == r.original_s / r.probe_s
+    assert "probe speedup" in format_layer_bench(rows, probe=True) and "probe" not in format_layer_bench(rows)
+
+
 def test_an_out_of_memory_row_is_reported_and_the_sweep_goes_on(monkeypatch):
     forward = FloorAttention.forward
 
