@@ -27,7 +27,7 @@ from primeify.errors import (
     TargetNotFoundError,
     WeightsError,
 )
-from primeify.spec import AttentionSpec
+from primeify.layers.spec import AttentionSpec
 
 from .common import mismatch_error
 

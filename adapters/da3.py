@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from primeify.data.preprocess import resize
 from primeify.errors import BackboneMismatchError, InputError, MissingPackageError, WeightsError
 from primeify.geometry import points_from_depth
-from primeify.spec import AttentionSpec, BoundCall
+from primeify.layers.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict
 from .common import find_submodules, flatten_outputs, join_path, mismatch_error

@@ -11,7 +11,7 @@ from __future__ import annotations
 from torch import nn
 
 from primeify.errors import InputError
-from primeify.spec import AttentionSpec
+from primeify.layers.spec import AttentionSpec
 
 from .base import SurgeryAdapter
 

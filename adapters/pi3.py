@@ -26,7 +26,7 @@ from typing import Any, cast
 from torch import Tensor, nn
 
 from primeify.geometry import c2w_to_w2c
-from primeify.spec import AttentionSpec, BoundCall
+from primeify.layers.spec import AttentionSpec, BoundCall
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
 from .common import find_submodules, flatten_outputs, join_path

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from primeify.data.preprocess import center_crop, resize
 from primeify.geometry import points_from_depth, pose_encoding_to_extri_intri
-from primeify.spec import AttentionSpec
+from primeify.layers.spec import AttentionSpec
 
 from .base import Adapter, import_upstream, load_weights, read_state_dict, upstream_or_twin
 from .common import drop_disabled_heads, find_submodules, flatten_outputs, join_path

@@ -12,11 +12,11 @@ import torch
 from torch import nn
 
 import primeify
-from primeify.calibrate import calibrate_thresholds
 from primeify.distill import Distiller
-from primeify.export import write_thresholds
-from primeify.recipe import validate_recipe
-from primeify.reference import ReferenceAttention
+from primeify.evaluate.calibrate import calibrate_thresholds
+from primeify.layers.reference import ReferenceAttention
+from primeify.model.export import write_thresholds
+from primeify.pipeline.recipe import validate_recipe
 
 
 class TinyViT(nn.Module):

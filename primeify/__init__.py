@@ -12,10 +12,7 @@
 
 from __future__ import annotations
 
-from importlib import metadata as _metadata
-
-from .attention import PrimeAttention
-from .config import PrimeConfig
+from .adapters import list_backbones
 from .distill import Distiller
 from .errors import (
     AlreadyWrappedError,
@@ -39,17 +36,20 @@ from .errors import (
     UnsupportedModuleError,
     WeightsError,
 )
-from .export import load, save
-from .inspection import format_inspection, inspect
-from .merging import MergedAttention, format_merging_report, merge_tokens, merged_layers, merging_report, unmerge_tokens
-from .policy import POLICY_NAMES
-from .recipe import RecipeError
-from .router import HeadRouter
-from .spec import AttentionSpec
-from .surgery import (
+from .layers.attention import PrimeAttention
+from .layers.config import PrimeConfig
+from .layers.policy import POLICY_NAMES
+from .layers.router import HeadRouter
+from .layers.spec import AttentionSpec
+from .layers.surrogate import SurrogateAttention
+from .merging.merging import MergedAttention, format_merging_report, merge_tokens, merged_layers, merging_report, unmerge_tokens
+from .model.export import save
+from .model.inspection import format_inspection, inspect
+from .model.surgery import (
     apply_probe_budget,
     apply_thresholds,
     format_routing_report,
+    load,
     prime_layers,
     routing_report,
     set_policy,
@@ -57,13 +57,8 @@ from .surgery import (
     unwrap,
     wrap,
 )
-from .surrogate import SurrogateAttention
-
-# pyproject.toml alone states the version; the installed metadata carries it here.
-try:
-    __version__ = _metadata.version("primeify")
-except _metadata.PackageNotFoundError:  # a source tree on sys.path that was never installed
-    __version__ = "0+unknown"
+from .pipeline.recipe import RecipeError
+from .version import __version__ as __version__  # pyproject.toml alone states it (`primeify.version`)
 
 __all__ = [
     "wrap",
@@ -116,9 +111,3 @@ __all__ = [
     "MergingError",
 ]
 
-
-def list_backbones() -> list[str]:
-    """Backbone names accepted by `wrap` and ``--backbone``."""
-    from .adapters import list_backbones as _list
-
-    return _list()

@@ -1,1 +1,1 @@
-"""Recipes shipped with primeify (YAML; see primeify.recipe for the schema)."""
+"""Recipes shipped with primeify (YAML; see primeify.pipeline.recipe for the schema)."""

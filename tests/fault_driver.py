@@ -1,6 +1,12 @@
 """Run ``primeify <argv>`` with one fault injected (used by test_faults.py in a child process).
 
     python fault_driver.py FAULT -- convert --backbone ... --out DIR ...
+    python fault_driver.py --serve
+
+``--serve`` runs many: it reads jobs, one JSON line each, ``{"fault": FAULT, "argv": [...], "stdout": FILE,
+"stderr": FILE}``, forks a child for each that goes on as ``fault_driver.py FAULT -- argv`` would, its output in
+the two files, and answers each job with a line holding the child's exit status as `subprocess` gives it (-N:
+killed by signal N). torch and primeify are imported once, before the forks: most of what a fresh process takes.
 
 FAULT is one of
     none                          no fault (the reference run, and the resumes)
@@ -13,6 +19,7 @@ FAULT is one of
 """
 
 import errno
+import json
 import os
 import signal
 import sys
@@ -31,8 +38,9 @@ def _half_written(path: str | Path, data: bytes, sig: str) -> None:
 
 
 def install(fault: str) -> None:
-    from primeify import convert, export
     from primeify.distill import checkpoint
+    from primeify.model import export
+    from primeify.pipeline import convert
 
     kind, *args = fault.split(":")
     if kind == "none":
@@ -103,12 +111,38 @@ def install(fault: str) -> None:
         raise SystemExit(f"unknown fault {fault!r}")
 
 
+def serve() -> dict:
+    """Fork each job of stdin and answer it with the child's exit status once it ends; returns in each child,
+    with its job, its stdin /dev/null and its stdout and stderr the job's files."""
+    for line in sys.stdin:
+        job = json.loads(line)
+        pid = os.fork()
+        if pid == 0:
+            for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, job["stdout"], os.O_WRONLY | os.O_CREAT),
+                                    (2, job["stderr"], os.O_WRONLY | os.O_CREAT)):
+                opened = os.open(path, flags)
+                os.dup2(opened, fd)
+                os.close(opened)
+            return job
+        print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
+    sys.exit(0)
+
+
 if __name__ == "__main__":
-    fault, sep, *argv = sys.argv[1:]
-    assert sep == "--", "usage: fault_driver.py FAULT -- primeify arguments"
     import torch
 
     torch.set_num_threads(1)  # every run of a comparison computes alike, bit for bit
+    if sys.argv[1:] == ["--serve"]:
+        # what every run imports, once for all the forks: most of a fresh process's start
+        import torch._dynamo  # noqa: F401  (by the first optimizer)
+
+        import primeify.cli  # noqa: F401
+
+        job = serve()
+        fault, argv = job["fault"], job["argv"]
+    else:
+        fault, sep, *argv = sys.argv[1:]
+        assert sep == "--", "usage: fault_driver.py FAULT -- primeify arguments"
     # Ctrl-C as in a terminal, also where the test runner was started in the background (a shell without job control
     # starts background commands with SIGINT ignored, and the children inherit that)
     signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from primeify.reference import ReferenceAttention, grid_positions
+from primeify.layers.reference import ReferenceAttention, grid_positions
 
 
 def ref_router_head(q: Tensor, k: Tensor, w_tanh: Tensor, w_sigmoid: Tensor, w_out: Tensor) -> tuple[Tensor, Tensor]:
@@ -134,8 +134,8 @@ def slow_routing_on_a_fake_clock(monkeypatch, seconds: float = 0.05) -> None:
     it: tests of what the benchmark does with timings must not depend on how busy the machine is."""
     from types import SimpleNamespace
 
-    from primeify.attention import PrimeAttention
     from primeify.bench import model as bench_module
+    from primeify.layers.attention import PrimeAttention
 
     clock = [0.0]
 

@@ -6,8 +6,8 @@ from helpers import randomize_, ref_exact_head, ref_qkv, ref_router_head, ref_su
 from torch.testing import assert_close
 
 from primeify import AttentionSpec, NonFiniteInputError, PrimeAttention
-from primeify.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy
-from primeify.reference import ReferenceAttention, grid_positions
+from primeify.layers.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy
+from primeify.layers.reference import ReferenceAttention, grid_positions
 
 
 def make_layer(dim=32, heads=4, qk_norm=True, rope=True, seed=0, dtype=torch.float32):

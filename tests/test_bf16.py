@@ -36,8 +36,8 @@ def test_a_bfloat16_model_trains_and_saves_float32_routers_and_surrogates(tmp_pa
     from safetensors.torch import load_file
 
     from primeify.distill.trainer import Distiller
-    from primeify.export import CONFIG_NAME, WEIGHTS_NAME
-    from primeify.recipe import validate_recipe
+    from primeify.model.export import CONFIG_NAME, WEIGHTS_NAME
+    from primeify.pipeline.recipe import validate_recipe
 
     torch.manual_seed(0)
     model = primeify.wrap(TinyAlternating().eval().to(torch.bfloat16), "generic", config={"targets": GLOBAL_TARGETS})

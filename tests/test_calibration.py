@@ -5,7 +5,7 @@ import torch
 from helpers import GLOBAL_TARGETS, TinyAlternating
 
 import primeify
-from primeify.calibrate import calibrate_thresholds
+from primeify.evaluate.calibrate import calibrate_thresholds
 
 
 def test_calibration_quantiles_are_of_saliencies_on_the_teachers_hidden_states():
@@ -34,8 +34,8 @@ def test_calibration_quantiles_are_of_saliencies_on_the_teachers_hidden_states()
 
 
 def test_stage2_trains_at_the_thresholds_that_are_exported(tmp_path, monkeypatch):
-    from primeify.convert import convert
     from primeify.distill.trainer import Distiller
+    from primeify.pipeline.convert import convert
 
     seen = []
     original = Distiller._stage2_loss
@@ -74,7 +74,7 @@ def test_calibrate_meets_an_exact_budget_and_writes_the_tradeoff(artifact, capsy
     import json
 
     from primeify.cli import main
-    from primeify.export import read_artifact
+    from primeify.model.export import read_artifact
 
     capsys.readouterr()
     assert main([*CALIBRATE, "--artifact", str(artifact), "--target", "exact=0.25", "--json"]) == 0
@@ -112,7 +112,7 @@ def test_bad_targets_are_usage_errors(artifact, capsys):
 
 
 def test_convert_meets_a_fidelity_floor_named_in_the_recipe(tmp_path):
-    from primeify.convert import convert
+    from primeify.pipeline.convert import convert
 
     fast = ["data.num_scenes=4", "data.val_samples=2", "data.views=3", "data.height=28", "data.width=28",
             "distill.stage1.epochs=1", "distill.stage2.epochs=1", "export.thresholds=calibrate", "export.max_abs_rel=0.002"]
@@ -124,12 +124,13 @@ def test_convert_meets_a_fidelity_floor_named_in_the_recipe(tmp_path):
     assert all(r["abs_rel_vs_teacher"] > 0.002 for r in cheaper)  # nothing cheaper met the floor
 
 
+@pytest.mark.slow
 def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tmp_path, capsys):
     import json
     import shutil
 
     from primeify.cli import main
-    from primeify.export import read_artifact
+    from primeify.model.export import read_artifact
     from primeify.teachers import pretrained
 
     planned = tmp_path / "planned"

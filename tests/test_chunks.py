@@ -5,23 +5,23 @@ import torch
 from helpers import randomize_, ref_router_head, ref_surrogate_head
 from torch.testing import assert_close
 
-import primeify.chunks
+import primeify.layers.chunks
 from primeify import AttentionSpec, PrimeAttention
-from primeify.chunks import token_chunks
-from primeify.policy import EXACT, FixedPolicy
-from primeify.reference import ReferenceAttention, grid_positions
-from primeify.router import HeadRouter
-from primeify.surrogate import SurrogateAttention
+from primeify.layers.chunks import token_chunks
+from primeify.layers.policy import EXACT, FixedPolicy
+from primeify.layers.reference import ReferenceAttention, grid_positions
+from primeify.layers.router import HeadRouter
+from primeify.layers.surrogate import SurrogateAttention
 
 
 @pytest.fixture
 def tiny_chunks(monkeypatch):
     """A budget of 1 KiB per chunk: a few tokens each, so every test sequence spans many chunks."""
-    monkeypatch.setattr(primeify.chunks, "CPU_CHUNK_BYTES", 1024)
+    monkeypatch.setattr(primeify.layers.chunks, "CPU_CHUNK_BYTES", 1024)
 
 
 def test_chunks_cover_the_tokens_in_order_within_the_budget(monkeypatch):
-    monkeypatch.setattr(primeify.chunks, "CPU_CHUNK_BYTES", 1000)
+    monkeypatch.setattr(primeify.layers.chunks, "CPU_CHUNK_BYTES", 1000)
     chunks = token_chunks(23, 300, torch.device("cpu"))  # 3 tokens of 300 bytes fit in 1000
     assert [(c.start, c.stop) for c in chunks] == [(0, 3), (3, 6), (6, 9), (9, 12), (12, 15), (15, 18), (18, 21), (21, 23)]
     assert token_chunks(23, 5000, torch.device("cpu")) == [slice(i, i + 1) for i in range(23)]  # never empty

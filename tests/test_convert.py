@@ -9,7 +9,7 @@ from torch.testing import assert_close
 import primeify
 from primeify.adapters import get_adapter
 from primeify.cli import main
-from primeify.export import CONFIG_NAME, WEIGHTS_NAME
+from primeify.model.export import CONFIG_NAME, WEIGHTS_NAME
 from primeify.teachers.source import resolve_teacher
 
 FAST = ["data.num_scenes=4", "data.val_samples=2", "data.views=2", "data.height=28", "data.width=28",
@@ -98,7 +98,8 @@ def test_weights_of_another_backbone_are_refused(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
-def write_images(folder, count, size=28, corrupt=()):
+def write_images(folder, count, size: tuple[int, int] = (28, 28), corrupt=()):
+    """``count`` random ``size`` (height, width) PNG frames; those in ``corrupt`` hold no image."""
     from PIL import Image
 
     folder.mkdir(parents=True)
@@ -108,10 +109,11 @@ def write_images(folder, count, size=28, corrupt=()):
         if i in corrupt:
             path.write_bytes(b"not an image")
         else:
-            pixels = (torch.rand(size, size, 3, generator=g) * 255).to(torch.uint8).numpy()
+            pixels = (torch.rand(*size, 3, generator=g) * 255).to(torch.uint8).numpy()
             Image.fromarray(pixels).save(path)
 
 
+@pytest.mark.slow
 def test_convert_on_an_image_folder_skips_and_counts_unreadable_images(tmp_path, capsys):
     data = tmp_path / "scenes"
     write_images(data / "a", 6, corrupt=(2,))
@@ -136,7 +138,7 @@ def test_an_empty_data_folder_is_refused(tmp_path, capsys):
 
 
 def test_held_out_folder_samples_come_from_scenes_never_trained_on(tmp_path):
-    from primeify.convert import build_datasets
+    from primeify.pipeline.convert import build_datasets
 
     data = tmp_path / "scenes"
     for name in ("a", "b", "c"):
@@ -149,7 +151,7 @@ def test_held_out_folder_samples_come_from_scenes_never_trained_on(tmp_path):
 
 
 def test_one_scene_gives_frame_disjoint_held_out_samples_and_says_so(tmp_path):
-    from primeify.convert import build_datasets
+    from primeify.pipeline.convert import build_datasets
 
     write_images(tmp_path / "only", 9)
     recipe = {"source": "folder", "path": str(tmp_path / "only"), "views": 3, "sampling": "stride", "stride": 1,
@@ -187,8 +189,9 @@ def test_an_image_the_backbone_cannot_take_is_skipped_before_training_with_its_r
     from PIL import Image
 
     data = tmp_path / "scenes"
-    write_images(data / "a", 6)
-    write_images(data / "b", 6)
+    wide = (28, 224)  # VGGT widens every frame to 518: wide frames keep its sequences short (70x518: 5 x 37 patches)
+    write_images(data / "a", 6, wide)
+    write_images(data / "b", 6, wide)
     Image.new("RGB", (2000, 20)).save(data / "a" / "frame_099.png")  # 518 x 0 after VGGT's resize
     out = tmp_path / "run"
     with pytest.warns(UserWarning, match=r"frame_099.png: 2000x20 pixels would become 518x0 for vggt"):
@@ -210,7 +213,7 @@ def test_frames_of_different_sizes_in_a_scene_are_named_in_a_warning(tmp_path):
 
 
 def test_the_demo_renders_at_its_trained_teachers_own_resolution(tmp_path, demo_run):
-    from primeify.recipe import load_recipe
+    from primeify.pipeline.recipe import load_recipe
     from primeify.teachers import read_card, shipped_teacher_dir
 
     data = read_card(shipped_teacher_dir("pi3"))["config"]["data"]

@@ -4,9 +4,9 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from primeify.cost import routing_cost
-from primeify.router import HeadRouter
-from primeify.surrogate import SurrogateAttention
+from primeify.layers.router import HeadRouter
+from primeify.layers.surrogate import SurrogateAttention
+from primeify.model.cost import routing_cost
 
 N, D, HIDDEN = 96, 16, 8
 

@@ -13,7 +13,7 @@ from torch.testing import assert_close
 
 import primeify
 from primeify.adapters import get_adapter
-from primeify.surgery import prime_layers
+from primeify.model.surgery import prime_layers
 from primeify.teachers import pretrained, read_card, shipped_teacher_dir
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.py"))

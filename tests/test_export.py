@@ -8,7 +8,7 @@ from torch.testing import assert_close
 
 import primeify
 from primeify import ArtifactError
-from primeify.export import CONFIG_NAME, WEIGHTS_NAME
+from primeify.model.export import CONFIG_NAME, WEIGHTS_NAME
 
 CONFIG = {"targets": GLOBAL_TARGETS, "tau_low": 0.02, "tau_high": 0.1}
 

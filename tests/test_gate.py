@@ -6,9 +6,9 @@ import torch
 from helpers import GLOBAL_TARGETS, TinyAlternating
 
 import primeify
-from primeify import gate
 from primeify.bench.layer import LayerBenchResult
-from primeify.gate import CACHE_NAME, AutoGate
+from primeify.layers import gate
+from primeify.layers.gate import CACHE_NAME, AutoGate
 
 
 def fake_bench(calls, crossover=1024):
@@ -32,7 +32,7 @@ def test_auto_measures_the_crossover_once_and_keeps_it_in_the_cache(tmp_path, mo
     calls, lines = [], []
     monkeypatch.setattr("primeify.bench.layer.bench_layer", fake_bench(calls))
     model = wrapped("auto")
-    primeify.surgery.share_gate(model, AutoGate(tmp_path / CACHE_NAME, (0.5, 0.3, 0.2), log=lines.append))
+    primeify.model.surgery.share_gate(model, AutoGate(tmp_path / CACHE_NAME, (0.5, 0.3, 0.2), log=lines.append))
     layers = list(primeify.prime_layers(model).values())
     with torch.no_grad():
         model(torch.randn(1, 2, 603, 32))  # 1206 tokens a layer: above 1024, routed

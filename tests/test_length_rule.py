@@ -4,8 +4,8 @@ import pytest
 import torch
 
 import primeify
-from primeify.calibrate import calibrate_thresholds
 from primeify.data.synthetic import SyntheticScenes
+from primeify.evaluate.calibrate import calibrate_thresholds
 from primeify.teachers import pretrained
 
 

@@ -11,10 +11,10 @@ from torch.testing import assert_close
 import primeify
 from primeify import BackboneMismatchError, MergedAttention, MergingError, PrimeAttention
 from primeify.adapters import get_adapter
-from primeify.compare import relative_error
 from primeify.data.synthetic import SyntheticScenes
+from primeify.evaluate.compare import relative_error
+from primeify.layers.spec import AttentionSpec
 from primeify.merging import DST_STRIDE, MergePlan, SharedPlans, bipartite_match, merge, partition, plan_merge, unmerge
-from primeify.spec import AttentionSpec
 from primeify.teachers import pretrained
 from primeify.twins import pi3, vggt
 
@@ -331,7 +331,7 @@ def kept_positions(backbone, plan_every, frames=3, seed=1):
 
 @pytest.mark.parametrize("backbone", TWINS)
 def test_layers_sharing_a_plan_see_their_leaders_merged_sequence_and_match_once(backbone, monkeypatch):
-    import primeify.merging as merging
+    import primeify.merging.merging as merging
 
     _, alone = kept_positions(backbone, 1, frames=4, seed=3)
     assert not torch.equal(alone[0], alone[1])  # each layer matching for itself keeps other tokens here

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from primeify.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy, make_policy, split_counts
+from primeify.layers.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy, make_policy, split_counts
 
 
 def test_routed_boundaries_follow_the_paper():

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.testing import assert_close
 
-from primeify.probe import exact_rows, probe_indices, projected_error
+from primeify.layers.probe import exact_rows, probe_indices, projected_error
 
 
 def test_probe_rows_spread_over_the_sequence_and_take_every_token_when_few():
@@ -20,8 +20,8 @@ def test_a_layer_s_probe_errors_match_a_per_row_float64_reference():
     from helpers import randomize_, ref_qkv, ref_surrogate_head
 
     from primeify import AttentionSpec, PrimeAttention
-    from primeify.reference import ReferenceAttention, grid_positions
-    from primeify.strided import strided_keys
+    from primeify.layers.reference import ReferenceAttention, grid_positions
+    from primeify.layers.strided import strided_keys
 
     torch.manual_seed(0)
     base = ReferenceAttention(32, 4, qk_norm=True, rope=True).double().eval()
@@ -74,7 +74,7 @@ def _wrapped():
 
 def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changing_the_output():
     import primeify
-    from primeify.policy import EXACT, MEAN
+    from primeify.layers.policy import EXACT, MEAN
 
     model, x = _wrapped(), torch.randn(2, 2, 9, 32)
     layers = primeify.prime_layers(model).values()
@@ -94,8 +94,8 @@ def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changin
 
 def test_a_calibrated_budget_sends_the_asked_share_of_heads_to_exact_attention():
     import primeify
-    from primeify.calibrate import calibrate_probe_budget
-    from primeify.policy import EXACT
+    from primeify.evaluate.calibrate import calibrate_probe_budget
+    from primeify.layers.policy import EXACT
 
     model = _wrapped()
     batches = [torch.randn(1, 2, 9, 32, generator=torch.Generator().manual_seed(i)) for i in range(4)]
@@ -127,7 +127,7 @@ def _probe_wrapped(**config):
 
 def test_routed_is_the_layer_s_criterion_at_its_own_budget_and_saliency_names_the_paper_s_router():
     import primeify
-    from primeify.policy import EXACT, MEAN, ProbePolicy, RoutedPolicy
+    from primeify.layers.policy import EXACT, MEAN, ProbePolicy, RoutedPolicy
 
     model, x = _probe_wrapped(probe_rows=5, probe_modes="mean+surrogate"), torch.randn(1, 2, 9, 32)
     layers = list(primeify.prime_layers(model).values())
@@ -150,7 +150,7 @@ def test_routed_is_the_layer_s_criterion_at_its_own_budget_and_saliency_names_th
 
 def test_the_probe_runs_no_router_unless_the_surrogate_is_among_its_modes(monkeypatch):
     import primeify
-    from primeify.router import HeadRouter
+    from primeify.layers.router import HeadRouter
 
     calls = []
     forward = HeadRouter.forward

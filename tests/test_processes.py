@@ -12,8 +12,8 @@ import torch
 from safetensors.torch import load_file
 from torch.testing import assert_close
 
-from primeify.export import CONFIG_NAME, WEIGHTS_NAME
-from primeify.processes import finish
+from primeify.cli.processes import finish
+from primeify.model.export import CONFIG_NAME, WEIGHTS_NAME
 
 # The smallest demo run: 4 scenes in batches of 2 (one sample per process), 2 steps per stage, default dropout.
 TINY = ["data.num_scenes=4", "data.val_samples=2", "data.views=2", "data.height=28", "data.width=28",
@@ -28,6 +28,7 @@ def convert(out: Path, *launcher: str) -> tuple[dict, dict, str]:
     return load_file(out / WEIGHTS_NAME), json.loads((out / CONFIG_NAME).read_text()), result.stdout
 
 
+@pytest.mark.slow
 def test_two_processes_convert_to_the_artifact_of_one(tmp_path):
     torchrun = Path(sys.executable).parent / "torchrun"
     if not torchrun.exists():

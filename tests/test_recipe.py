@@ -1,7 +1,7 @@
 import pytest
 import yaml
 
-from primeify.recipe import RecipeError, dump_recipe, list_recipes, load_recipe, parse_overrides, validate_recipe
+from primeify.pipeline.recipe import RecipeError, dump_recipe, list_recipes, load_recipe, parse_overrides, validate_recipe
 
 BACKBONES = ["vggt", "vggt-omega", "pi3", "da3", "generic"]
 
@@ -82,8 +82,8 @@ def test_fixed_relative_thresholds_must_be_above_uniform_and_absolute_ones_at_mo
 def test_the_surgery_section_is_primeconfig_with_the_recipe_defaults_stated_once():
     from dataclasses import fields
 
-    from primeify.config import CHOICES, PrimeConfig
-    from primeify.recipe import RECIPE_SURGERY_DEFAULTS, SCHEMA
+    from primeify.layers.config import CHOICES, PrimeConfig
+    from primeify.pipeline.recipe import RECIPE_SURGERY_DEFAULTS, SCHEMA
 
     base = PrimeConfig()
     names = {f.name for f in fields(PrimeConfig)}
@@ -97,7 +97,7 @@ def test_the_surgery_section_is_primeconfig_with_the_recipe_defaults_stated_once
 
 
 def test_data_workers_is_auto_or_a_bounded_count_and_may_change_on_resume():
-    from primeify.runs import changed_keys
+    from primeify.pipeline.runs import changed_keys
 
     assert load_recipe("vggt")["data"]["workers"] == "auto"
     assert load_recipe("vggt", ["data.workers=3"])["data"]["workers"] == 3
@@ -120,7 +120,7 @@ def test_min_tokens_is_measured_by_default_and_takes_a_count_or_auto():
 
 
 def test_the_paper_recipe_is_the_paper_s_method_for_any_backbone():
-    from primeify.config import PrimeConfig
+    from primeify.layers.config import PrimeConfig
 
     for backbone in ("vggt", "pi3"):
         recipe = load_recipe("paper", backbone=backbone)

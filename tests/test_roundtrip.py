@@ -1,7 +1,7 @@
 """Artifacts round-trip: every option that changes what an artifact holds or how it runs survives `convert` (or
 `primeify.save`) and a load in a fresh process, bit for bit, and ``exact`` stays the unwrapped original.
 
-The reference is the model in memory at the moment it is saved (`primeify.export.save` is spied on inside
+The reference is the model in memory at the moment it is saved (`primeify.model.export.save` is spied on inside
 `convert`), never a second load of the same files: a setting that save drops and load fills with a default would
 otherwise agree with itself. `test_every_recipe_option_is_classified` makes a new option fail until it has a
 case here or a reason why it does not reach the artifact.
@@ -19,12 +19,12 @@ from roundtrip_driver import describe
 from safetensors.torch import load_file, save_file
 
 import primeify
-from primeify import export
 from primeify.adapters import get_adapter
 from primeify.cli import main
-from primeify.config import PrimeConfig
-from primeify.recipe import SCHEMA
-from primeify.static import apply_plan, plan_on
+from primeify.layers.config import PrimeConfig
+from primeify.model import export
+from primeify.model.static import apply_plan, plan_on
+from primeify.pipeline.recipe import SCHEMA
 from primeify.teachers.source import resolve_teacher
 
 TINY = ["data.num_scenes=2", "data.val_samples=2", "data.views=2", "data.height=28", "data.width=28",

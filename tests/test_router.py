@@ -2,7 +2,7 @@ import torch
 from helpers import randomize_, ref_router_head
 from torch.testing import assert_close
 
-from primeify.router import HeadRouter
+from primeify.layers.router import HeadRouter
 
 
 def test_router_matches_per_head_float64_reference():
@@ -40,7 +40,7 @@ def test_router_bf16_input_keeps_float32_saliency():
 
 def test_bf16_inference_follows_the_float64_reference_across_token_chunks(monkeypatch):
     # bf16 gates' matmul, float32 for the rest; a small chunk size makes the online softmax span several chunks
-    monkeypatch.setattr("primeify.chunks.CPU_CHUNK_BYTES", 2 * 3 * 2 * 5 * 4 * 7)  # (B, H, 2h) float32: 7 tokens a chunk
+    monkeypatch.setattr("primeify.layers.chunks.CPU_CHUNK_BYTES", 2 * 3 * 2 * 5 * 4 * 7)  # (B, H, 2h) float32: 7 tokens a chunk
     router = randomize_(HeadRouter(3, 8, hidden=5), seed=2).to(torch.bfloat16)
     q, k = torch.randn(2, 3, 40, 8, dtype=torch.bfloat16), torch.randn(2, 3, 40, 8, dtype=torch.bfloat16)
     with torch.no_grad():

@@ -8,8 +8,8 @@ from safetensors.torch import load_file
 from torch.testing import assert_close
 
 from primeify.cli import main
-from primeify.export import CONFIG_NAME, WEIGHTS_NAME
-from primeify.runs import REPLACED, changed_keys
+from primeify.model.export import CONFIG_NAME, WEIGHTS_NAME
+from primeify.pipeline.runs import REPLACED, changed_keys
 
 FAST = ["data.num_scenes=4", "data.val_samples=2", "data.views=2", "data.height=28", "data.width=28",
         "distill.stage1.epochs=1", "distill.stage2.epochs=1", "distill.checkpoint_every=1"]
@@ -144,7 +144,7 @@ def test_a_folder_holding_a_run_names_both_ways_forward(finished, capsys):
 
 
 def test_resume_and_overwrite_together_are_refused(finished):
-    from primeify.convert import convert as run
+    from primeify.pipeline.convert import convert as run
 
     with pytest.raises(ValueError, match="pass one of them"):
         run("vggt", finished, resume=True, overwrite=True)

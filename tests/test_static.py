@@ -4,8 +4,8 @@ import pytest
 import torch
 from helpers import randomize_
 
-from primeify.policy import EXACT, MEAN, STRIDED, SURROGATE
-from primeify.static import StaticPolicy, derive_plan
+from primeify.layers.policy import EXACT, MEAN, STRIDED, SURROGATE
+from primeify.model.static import StaticPolicy, derive_plan
 
 
 def test_a_stable_head_keeps_its_mode_and_an_unstable_one_its_costliest_frequent_mode():
@@ -49,7 +49,7 @@ def test_a_plan_of_the_routed_modes_gives_the_routed_output_without_routing():
     import primeify
     from primeify.adapters import get_adapter
     from primeify.data.synthetic import SyntheticScenes
-    from primeify.static import apply_plan
+    from primeify.model.static import apply_plan
 
     adapter, model = get_adapter("vggt"), _routed_teacher()
     images = SyntheticScenes(1, 6, 84, 112, seed=1)[0]["images"][None]
@@ -74,9 +74,9 @@ def test_a_plan_of_the_routed_modes_gives_the_routed_output_without_routing():
 
 
 def test_a_static_layer_compiles_as_one_graph():
-    from primeify.attention import PrimeAttention
-    from primeify.reference import ReferenceAttention
-    from primeify.spec import AttentionSpec
+    from primeify.layers.attention import PrimeAttention
+    from primeify.layers.reference import ReferenceAttention
+    from primeify.layers.spec import AttentionSpec
 
     torch.manual_seed(0)
     # q/k norm, no RoPE: VGGT's and Pi3's RoPE size their tables from the positions' maximum, a data-dependent
@@ -96,7 +96,7 @@ def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path
     import primeify
     from primeify.adapters import get_adapter
     from primeify.errors import ArtifactError
-    from primeify.export import CONFIG_NAME, write_static_plan
+    from primeify.model.export import CONFIG_NAME, write_static_plan
 
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")
@@ -118,10 +118,10 @@ def test_an_artifact_carries_its_plan_and_refuses_one_that_does_not_fit(tmp_path
 @pytest.mark.parametrize("modes", [(MEAN, EXACT), (SURROGATE, MEAN), (EXACT, SURROGATE)])
 @pytest.mark.parametrize("value, message", [(float("nan"), "1 NaN and 0 Inf"), (float("inf"), "0 NaN and 1 Inf")])
 def test_a_static_plan_still_refuses_non_finite_inputs_in_any_token(modes, value, message):
-    from primeify.attention import PrimeAttention
     from primeify.errors import NonFiniteInputError
-    from primeify.reference import ReferenceAttention
-    from primeify.spec import AttentionSpec
+    from primeify.layers.attention import PrimeAttention
+    from primeify.layers.reference import ReferenceAttention
+    from primeify.layers.spec import AttentionSpec
 
     layer = PrimeAttention(ReferenceAttention(32, 2, qk_norm=False, rope=False), AttentionSpec()).eval()
     layer.policy = StaticPolicy(modes)
@@ -132,9 +132,9 @@ def test_a_static_plan_still_refuses_non_finite_inputs_in_any_token(modes, value
 
 
 def test_a_static_layer_at_inference_takes_the_routed_layers_copies_with_the_same_output():
-    from primeify.attention import PrimeAttention
-    from primeify.reference import ReferenceAttention
-    from primeify.spec import AttentionSpec
+    from primeify.layers.attention import PrimeAttention
+    from primeify.layers.reference import ReferenceAttention
+    from primeify.layers.spec import AttentionSpec
 
     torch.manual_seed(0)
     layer = PrimeAttention(ReferenceAttention(96, 6, qk_norm=True, rope=True), AttentionSpec()).eval()
@@ -156,7 +156,7 @@ def test_a_plan_from_samples_shorter_than_the_gate_records_the_routers_decisions
     import primeify
     from primeify.adapters import get_adapter
     from primeify.data.synthetic import SyntheticScenes
-    from primeify.static import plan_on
+    from primeify.model.static import plan_on
 
     model = _routed_teacher()
     layers = primeify.prime_layers(model)

@@ -8,9 +8,9 @@ from helpers import ref_qkv
 from torch.testing import assert_close
 
 from primeify import AttentionSpec, PrimeAttention
-from primeify.policy import EXACT, MEAN, STRIDED, StaticPolicy
-from primeify.reference import ReferenceAttention, grid_positions
-from primeify.strided import strided_keys
+from primeify.layers.policy import EXACT, MEAN, STRIDED, StaticPolicy
+from primeify.layers.reference import ReferenceAttention, grid_positions
+from primeify.layers.strided import strided_keys
 
 
 def test_each_frame_keeps_its_special_tokens_and_every_stride_th_patch():

@@ -183,7 +183,7 @@ def test_inspect_reports_targets_and_added_parameters_without_changing_the_model
 
 
 def test_policy_set_restores_each_layers_previous_policy_even_after_an_error():
-    from primeify.surgery import temporary_policy
+    from primeify.model.surgery import temporary_policy
 
     model = primeify.wrap(get_adapter("vggt").tiny_model(), "vggt")
     primeify.set_policy(model, "fixed", fractions=(0.5, 0.25, 0.25))
@@ -196,7 +196,7 @@ def test_policy_set_restores_each_layers_previous_policy_even_after_an_error():
 
 
 def test_apply_thresholds_checks_every_layer_before_changing_any():
-    from primeify.surgery import apply_thresholds
+    from primeify.model.surgery import apply_thresholds
 
     model = primeify.wrap(get_adapter("vggt").tiny_model(), "vggt")
     layers = list(primeify.prime_layers(model).values())
@@ -208,7 +208,7 @@ def test_apply_thresholds_checks_every_layer_before_changing_any():
 
 
 def test_apply_thresholds_after_set_policy_changes_the_next_routing():
-    from primeify.surgery import apply_thresholds, mode_counts
+    from primeify.model.surgery import apply_thresholds, mode_counts
 
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")

@@ -2,7 +2,7 @@ import torch
 from helpers import randomize_, ref_surrogate_head
 from torch.testing import assert_close
 
-from primeify.surrogate import SurrogateAttention
+from primeify.layers.surrogate import SurrogateAttention
 
 
 def test_surrogate_matches_per_head_float64_reference():

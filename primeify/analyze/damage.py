@@ -5,8 +5,8 @@ any good is measured here, head by head: every other head exact, one head alone 
 of one layer), on calibration scenes, against the model's own exact predictions (output, depth, pose, point
 errors). Beside each head, the criteria a router could decide by, from the exact pass: MaxAttn of the mean
 query, the entropy of the queries' attention, the router's saliency, and the probe-row estimates of each cheap
-mode's error (`primeify.probe`); each criterion's Spearman correlation with the measured damage says how well it
-ranks the heads. `primeify.static.plan_by_damage` spends a cost budget on the heads it shows matter.
+mode's error (`primeify.layers.probe`); each criterion's Spearman correlation with the measured damage says how well it
+ranks the heads. `primeify.model.static.plan_by_damage` spends a cost budget on the heads it shows matter.
 """
 
 from __future__ import annotations
@@ -17,15 +17,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import output_errors, run_under
+from ..evaluate.compare import output_errors, run_under
 from ..evaluate.table import first_sample, geometry_against
-from ..policy import EXACT, MODE_NAMES, PROBED, ExactPolicy, StaticPolicy
-from ..surgery import min_tokens_set_to, prime_layers, temporary_policy
+from ..layers.policy import EXACT, MODE_NAMES, PROBED, ExactPolicy, StaticPolicy
+from ..model.surgery import min_tokens_set_to, prime_layers, temporary_policy
 from .attention import head_statistics
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
-    from ..attention import PrimeAttention
+    from ..layers.attention import PrimeAttention
 
 __all__ = ["head_damage", "spearman", "format_head_damage", "DAMAGE_METRICS", "CRITERIA"]
 

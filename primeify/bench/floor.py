@@ -14,8 +14,8 @@ from typing import Any
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..attention import PrimeAttention
-from ..policy import EXACT
+from ..layers.attention import PrimeAttention
+from ..layers.policy import EXACT
 
 __all__ = ["FloorAttention", "exact_heads"]
 

@@ -22,11 +22,11 @@ from typing import Any, cast
 
 import torch
 
-from ..attention import PrimeAttention
-from ..calibrate import budget_for
-from ..policy import FixedPolicy, Mode, ProbePolicy, StaticPolicy, split_counts
-from ..reference import ReferenceAttention, grid_positions
-from ..spec import AttentionSpec
+from ..evaluate.calibrate import budget_for
+from ..layers.attention import PrimeAttention
+from ..layers.policy import FixedPolicy, Mode, ProbePolicy, StaticPolicy, split_counts
+from ..layers.reference import ReferenceAttention, grid_positions
+from ..layers.spec import AttentionSpec
 from .floor import FloorAttention
 from .model import _is_oom
 from .timing import median_times, ratio

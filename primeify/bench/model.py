@@ -23,12 +23,12 @@ from typing import Any, cast
 import torch
 from torch import Tensor, nn
 
-from ..attention import PrimeAttention
-from ..compare import heads_per_mode
-from ..merge_plan import shared_plans
-from ..merging import MergedAttention
-from ..policy import THREE_MODES, StaticPolicy
-from ..surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
+from ..evaluate.compare import heads_per_mode
+from ..layers.attention import PrimeAttention
+from ..layers.policy import THREE_MODES, StaticPolicy
+from ..merging.merge_plan import shared_plans
+from ..merging.merging import MergedAttention
+from ..model.surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
 from .floor import FloorAttention, exact_heads
 from .measure import count_flops, peak_memory, time_inside
 from .timing import ratio, sync

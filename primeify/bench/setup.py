@@ -64,8 +64,7 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
     Raises:
         BenchSetupError: a combination that cannot be measured, named with its fix.
     """
-    from .. import set_policy, wrap
-    from ..surgery import prime_layers
+    from ..model.surgery import prime_layers, set_policy, wrap
     from ..teachers.source import resolve_teacher
 
     if (artifact is None) == (fractions is None):
@@ -81,7 +80,7 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
     else:
         record = None
         if artifact is not None and weights is None:
-            from ..export import read_artifact
+            from ..model.export import read_artifact
 
             record = read_artifact(artifact).summary.get("teacher")
         model, teacher = resolve_teacher(adapter, weights, record=record)

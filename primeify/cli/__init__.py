@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..version import __version__
 from . import analyze, bench, calibrate, convert, evaluate, inspection, recipes, teacher
 from .common import UsageError
 
@@ -52,8 +53,6 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from .. import __version__
-
     return __version__
 
 
@@ -78,7 +77,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
         _check_device(args.device)
     if getattr(args, "plot", None):
         from ..errors import MissingPackageError
-        from ..plots import pyplot
+        from .plots import pyplot
 
         try:
             pyplot()
@@ -119,7 +118,7 @@ def _interrupted(args: argparse.Namespace, argv: Sequence[str]) -> str:
     from ..distill.checkpoint import latest_checkpoint
 
     checkpoint = latest_checkpoint(Path(args.out) / "train")
-    if checkpoint is None:  # nothing to lose: the same command starts the run again (see primeify.runs)
+    if checkpoint is None:  # nothing to lose: the same command starts the run again (see primeify.pipeline.runs)
         return f"{where}, before the first checkpoint; `{shlex.join(['primeify', *argv])}` starts the run again"
     words = ["primeify", *(word for word in argv if word not in ("--resume", "--overwrite")), "--resume"]
     return f"{where}; `{shlex.join(words)}` continues the run from {checkpoint.name}"
@@ -137,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _configure_logging(getattr(args, "verbose", False))
     debug = getattr(args, "debug", False) or os.environ.get("PRIMEIFY_DEBUG", "") not in ("", "0")
     from ..errors import PrimeifyError
-    from ..processes import finish
+    from .processes import finish
 
     try:
         _check_inputs(args)

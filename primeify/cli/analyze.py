@@ -12,8 +12,8 @@ __all__ = ["add_parser", "run"]
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import wrap
     from ..analyze.damage import format_head_damage, head_damage
+    from ..model.surgery import wrap
 
     adapter = adapter_for(args)
     model, teacher = teacher_for(adapter, args.weights, args.artifact)
@@ -22,7 +22,7 @@ def run(args: argparse.Namespace) -> int:
     report = head_damage(adapter, model, samples, args.modes, rows=args.rows)
     report["model"] = teacher["description"] + (f", routers of {args.artifact}" if args.artifact else ", untrained routers")
     if args.plot:
-        from ..plots import plot_head_damage
+        from .plots import plot_head_damage
 
         plot_head_damage(report, args.plot)
     print(json.dumps(report, indent=2) if args.json else f"{report['model']}\n" + format_head_damage(report))

@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
                                    else "") + ("; memory: peak above the weights, one fresh "
                                                                   "process per figure" if cpu and not args.no_memory else ""))
     if args.plot:
-        from ..plots import plot_latency
+        from .plots import plot_latency
 
         plot_latency(rows, args.plot, args.backbone)
     return 0
@@ -148,7 +148,7 @@ def run_layer(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.warmup < 0:
         raise UsageError(f"--repeats must be >= 1 and --warmup >= 0, got {args.repeats} and {args.warmup}")
     if args.plot:
-        from ..plots import pyplot
+        from .plots import pyplot
 
         pyplot()  # without matplotlib, fail now rather than after the sweep
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
@@ -173,7 +173,7 @@ def run_layer(args: argparse.Namespace) -> int:
         print(f"crossover: Prime is faster from {point} tokens on (set surgery.min_tokens={point})" if point else
               "crossover: Prime is not faster at any measured token count; measure longer sequences")
     if args.plot:
-        from ..plots import plot_layer_scaling
+        from .plots import plot_layer_scaling
 
         plot_layer_scaling(results, args.plot)
     return 0

@@ -1,4 +1,4 @@
-"""`primeify calibrate`: an artifact's probe budget or thresholds for a target (`primeify.calibrate`)."""
+"""`primeify calibrate`: an artifact's probe budget or thresholds for a target (`primeify.evaluate.calibrate`)."""
 
 from __future__ import annotations
 
@@ -26,9 +26,9 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
     """Derive the static plan at the artifact's thresholds over ``--static-views`` and write it into the artifact."""
     import copy
 
-    from ..compare import output_errors, run_under
-    from ..export import write_static_plan
-    from ..static import apply_plan, format_plan, plan_by_damage, plan_on
+    from ..evaluate.compare import output_errors, run_under
+    from ..model.export import write_static_plan
+    from ..model.static import apply_plan, format_plan, plan_by_damage, plan_on
 
     by_views = {}
     for views in args.static_views:  # the plan must hold across lengths: samples of each
@@ -70,15 +70,15 @@ def _static_plan(args: argparse.Namespace, adapter: Any, model: Any, teacher: di
 def _held_out_exact_share(artifact: str) -> float:
     """The share of heads the artifact routed to exact attention on its held-out samples (the paper's 8 % if not
     recorded): a plan by damage at that budget costs what routing did."""
-    from ..export import read_artifact
+    from ..model.export import read_artifact
 
     return read_artifact(artifact).mix[2]
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import wrap
-    from ..calibrate import apply_point, choose, explore, format_tradeoff, parse_targets
-    from ..export import write_probe_budget, write_thresholds
+    from ..evaluate.calibrate import apply_point, choose, explore, format_tradeoff, parse_targets
+    from ..model.export import write_probe_budget, write_thresholds
+    from ..model.surgery import wrap
 
     if not args.target and not args.static:
         raise UsageError("give --target KEY=VALUE (thresholds for a target), --static (a static plan), or both")

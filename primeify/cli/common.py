@@ -90,7 +90,7 @@ def teacher_for(adapter: Adapter, weights: str | None, artifact: str | None) -> 
 
     record = None
     if artifact is not None and weights is None:
-        from ..export import read_artifact
+        from ..model.export import read_artifact
 
         record = read_artifact(artifact).summary.get("teacher")
     return resolve_teacher(adapter, weights, record=record)

@@ -1,4 +1,4 @@
-"""`primeify convert`: a backbone in, its Prime artifact out (`primeify.convert.convert`)."""
+"""`primeify convert`: a backbone in, its Prime artifact out (`primeify.pipeline.convert.convert`)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ __all__ = ["add_parser", "run"]
 def run(args: argparse.Namespace) -> int:
     from accelerate import PartialState
 
-    from ..convert import convert, format_summary
+    from ..pipeline.convert import convert, format_summary
 
     summary = convert(args.backbone, args.out, weights=args.weights, data=args.data, recipe=args.recipe,
                       overrides=args.overrides, resume=args.resume, overwrite=args.overwrite, preset=args.preset)

@@ -55,8 +55,8 @@ def _rival(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import prime_layers, wrap
     from ..evaluate.runner import evaluate, format_evaluation
+    from ..model.surgery import prime_layers, wrap
 
     adapter = adapter_for(args)
     if args.artifact is None:
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
                   teacher=teacher["description"])
     print(json.dumps(report, indent=2) if args.json else format_evaluation(report))
     if args.plot:
-        from ..plots import plot_routing
+        from .plots import plot_routing
 
         plot_routing(report, args.plot)
     return 0

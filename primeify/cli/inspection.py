@@ -12,7 +12,7 @@ __all__ = ["add_parser", "run"]
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..inspection import format_inspection, inspect
+    from ..model.inspection import format_inspection, inspect
     from ..teachers.source import resolve_teacher
 
     model, teacher = resolve_teacher(adapter_for(args), args.weights)

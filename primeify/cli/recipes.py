@@ -9,7 +9,7 @@ __all__ = ["add_parser", "run"]
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..recipe import list_recipes, load_recipe
+    from ..pipeline.recipe import list_recipes, load_recipe
 
     if args.action == "list":
         print("\n".join(list_recipes()))

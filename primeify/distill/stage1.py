@@ -17,8 +17,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from ..attention import every_pair
-from ..policy import LayerPolicy
+from ..layers.attention import every_pair
+from ..layers.policy import LayerPolicy
 from .losses import latent_loss, router_loss
 from .targets import attention_targets
 

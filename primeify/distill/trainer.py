@@ -12,7 +12,7 @@ model run under the ``exact`` policy on the same batch (``target: outputs``); or
 matches the teacher's output of that layer (``layers``); or both. The loss per tensor is the
 mean squared error divided by the teacher tensor's variance, so that outputs of every scale
 count alike. With ``train_exact_projections`` the routed path's own copies of the q/k/v and output
-projections (`primeify.tuned`) are tuned too; the base model is never changed, so the teacher pass is
+projections (`primeify.layers.tuned`) are tuned too; the base model is never changed, so the teacher pass is
 the original model under the ``exact`` policy.
 
 Mean pooling needs no training; export adds it by thresholds. Data order is a function of
@@ -38,11 +38,11 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..attention import PrimeAttention
 from ..errors import InputError, InputNotFoundError
-from ..policy import BINARY, PAPER_STAGE2, THREE_MODES
+from ..layers.attention import PrimeAttention
+from ..layers.policy import BINARY, PAPER_STAGE2, THREE_MODES
+from ..model.surgery import prime_layers, set_policy
 from ..seeds import derive_seed
-from ..surgery import prime_layers, set_policy
 from .checkpoint import (
     append_jsonl,
     checkpoint_all_processes,
@@ -229,7 +229,7 @@ class Distiller:
         return THREE_MODES if self.cfg["stage2"]["mix"] == "all" else PAPER_STAGE2
 
     def projections(self) -> dict[str, nn.Parameter]:
-        """The routed path's tuned q/k/v and output projections (`primeify.tuned`), which stage 2 trains, by model name;
+        """The routed path's tuned q/k/v and output projections (`primeify.layers.tuned`), which stage 2 trains, by model name;
         empty unless the layers were built with ``tuned_projections``."""
         return {f"{path}.{name}": p for path, layer in prime_layers(self.raw_model).items()
                 for name, p in layer.prime_parameters().items() if name.startswith("tuned.")}

@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import add_counts, heads_per_mode, output_errors, run_under
-from ..cost import layer_cost
-from ..surgery import prime_layers
+from ..model.cost import layer_cost
+from ..model.surgery import prime_layers
+from .compare import add_counts, heads_per_mode, output_errors, run_under
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
 if TYPE_CHECKING:

@@ -7,17 +7,17 @@ Rows per view count, on the same samples:
   thresholds;
 - the other criterion at the same cost (`equal_cost_rival`, calibrated on other scenes than the table's):
   ``saliency`` (the paper's router at thresholds) beside a probe artifact, ``measured`` (the probe,
-  `primeify.policy.ProbePolicy`) beside a saliency one;
+  `primeify.layers.policy.ProbePolicy`) beside a saliency one;
 - ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``), drawn
   afresh for every layer and sample;
 - ``router+mean`` beside a saliency artifact: Prime's routers and thresholds, but every surrogate head
   mean-pooled instead (binary routing): the same exact heads, no surrogate;
-- ``static`` where every layer has a static plan (`primeify.static`): the plan instead of the criterion;
+- ``static`` where every layer has a static plan (`primeify.model.static`): the plan instead of the criterion;
 - with ``merge`` (a ratio): ``merge``, token merging (`primeify.merging`) around the original attention,
   and ``prime+merge``, merging before Prime's routing.
 
 Columns: the routing mix and its ``cost``, the attention FLOPs of the global layers as a fraction of exact
-attention's, routing overhead included (`primeify.cost`); against ground truth depth AbsRel (sequence-aligned),
+attention's, routing overhead included (`primeify.model.cost`); against ground truth depth AbsRel (sequence-aligned),
 pose AUC@30 and Chamfer distance (``cd`` = acc + comp); against the teacher the same three with the teacher's
 predictions as truth, and the cosine similarity of the wrapped layers' outputs (per layer in
 ``layer_cosines``, their mean in ``layer_cosine``). Point clouds are scored on every ``point_stride``-th pixel
@@ -32,16 +32,17 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..compare import Pass, add_counts, heads_per_mode, run_under
-from ..cost import layer_cost
-from ..merging import merge_tokens, unmerge_tokens
-from ..policy import BINARY, MODE_NAMES
-from ..surgery import prime_layers
+from ..layers.policy import BINARY, MODE_NAMES
+from ..merging.merging import merge_tokens, unmerge_tokens
+from ..model.cost import layer_cost
+from ..model.surgery import prime_layers
+from .calibrate import budget_for, collect_probe_errors, collect_saliencies, thresholds_for
+from .compare import Pass, add_counts, heads_per_mode, run_under
 from .metrics import depth_metrics, pointcloud_metrics, pose_metrics, token_fidelity
 
 if TYPE_CHECKING:
     from ..adapters import Adapter
-    from ..attention import PrimeAttention
+    from ..layers.attention import PrimeAttention
 
 __all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "format_fidelity_table", "geometry_against", "first_sample"]
 
@@ -112,8 +113,6 @@ def equal_cost_rival(adapter: Adapter, model: nn.Module, batches: Sequence[Tenso
     of its budgets (or thresholds) sending each candidate exact share of the teacher's own heads to exact attention,
     the one whose cost there is closest. Returns the rival's ``row``, ``policy`` and ``options``, its ``cost`` and
     Prime's (``prime_cost``)."""
-    from ..calibrate import budget_for, collect_probe_errors, collect_saliencies, thresholds_for
-
     row, policy = RIVALS[_criterion(model)]
     target = _mix_cost(adapter, model, batches, "routed", "routed")
     if policy == "probe":
@@ -188,7 +187,7 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
 
 
 def _cost(row: str, mix: dict[str, float], tokens: int, layer: PrimeAttention) -> float:
-    """The row's attention FLOPs over exact attention's (`primeify.cost.layer_cost`): the artifact's criterion
+    """The row's attention FLOPs over exact attention's (`primeify.model.cost.layer_cost`): the artifact's criterion
     decides for ``prime`` (and ``prime+merge``), the rival's for its row, the router for ``router+mean``; nothing for
     a static plan or random heads; the teacher is exact attention itself."""
     if row == "teacher":

@@ -21,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..errors import TeacherError
+from ..version import __version__
 from .config import TEACHER_NAMES, build_model, saved_teacher_config
 
 __all__ = ["CARD_NAME", "WEIGHTS_NAME", "FORMAT", "save_teacher", "read_card", "load_teacher", "shipped_teacher_dir",
@@ -48,8 +49,6 @@ def save_teacher(model: nn.Module, cfg: dict[str, Any], folder: str | Path, card
     save_file(state, tmp, metadata={"format": FORMAT})
     tmp.chmod(0o644)  # package data, readable by everyone like the rest of the folder
     tmp.replace(folder / WEIGHTS_NAME)
-    from .. import __version__
-
     full = {"format": FORMAT, "format_version": 1, "primeify_version": __version__, "name": cfg["name"],
             "backbone": cfg["backbone"], "config": cfg, **card,
             "weights": {"file": WEIGHTS_NAME, "dtype": str(_STORED_DTYPE).removeprefix("torch."),

@@ -1,7 +1,7 @@
 """Teacher configurations: which architecture, at what size, trained how, on which scenes.
 
 A configuration has the same shape for every teacher (``model``, ``data``, ``train``, ``loss``),
-validated like the distillation recipes (`primeify.recipe`): every problem at once with its dotted
+validated like the distillation recipes (`primeify.pipeline.recipe`): every problem at once with its dotted
 path, unknown keys with the closest valid one. ``model`` differs per backbone. The defaults below are
 the shipped teachers' own configurations; ``key=value`` overrides go through the same validator.
 """
@@ -16,7 +16,7 @@ from typing import Any, cast
 import yaml
 from torch import nn
 
-from ..recipe import Field, RecipeError, merge, parse_overrides, validate_schema
+from ..pipeline.recipe import Field, RecipeError, merge, parse_overrides, validate_schema
 
 __all__ = ["TEACHER_NAMES", "teacher_config", "saved_teacher_config", "load_teacher_config", "dump_teacher_config",
            "scene_options", "build_model"]

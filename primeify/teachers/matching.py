@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..spec import AttentionSpec, BoundCall
+from ..layers.spec import AttentionSpec, BoundCall
 
 __all__ = ["patch_correspondences", "AttentionTaps"]
 

@@ -1,7 +1,7 @@
 """`primeify teacher train`: configuration in, a trained teacher folder (weights + card) out.
 
 The run folder holds ``teacher.yaml`` (the resolved configuration), ``train/`` (checkpoints and
-``log.jsonl``) and, once training is done, ``model.safetensors`` and ``card.json``; `primeify.runs`
+``log.jsonl``) and, once training is done, ``model.safetensors`` and ``card.json``; `primeify.pipeline.runs`
 says what ``--resume`` and ``--overwrite`` keep (the saved configuration; the old run until the new
 one completes).
 """
@@ -17,7 +17,7 @@ from typing import Any, cast
 
 import torch
 
-from ..runs import RunFolder, flatten, refuse_changes
+from ..pipeline.runs import RunFolder, flatten, refuse_changes
 from .card import CARD_NAME, WEIGHTS_NAME, load_teacher, save_teacher
 from .config import build_model, dump_teacher_config, load_teacher_config, teacher_config
 from .transfer import init_record, initial_weights

@@ -10,15 +10,13 @@ configuration, said to be so. The record (``{"kind", ...}``) goes into an artifa
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from torch import nn
 
+from ..adapters import Adapter, SurgeryAdapter, no_builtin_model
 from ..errors import InputNotFoundError, NoBuiltinModelError
 from .card import describe_teacher, is_teacher_dir, load_teacher, shipped_teacher_dir
-
-if TYPE_CHECKING:
-    from primeify.adapters import Adapter, SurgeryAdapter
 
 __all__ = ["resolve_teacher"]
 
@@ -34,8 +32,6 @@ def resolve_teacher(adapter: SurgeryAdapter, weights: str | Path | None = None, 
         seed: the tiny random configuration's seed, where it is used.
         record: an artifact's teacher record; used when ``weights`` is None.
     """
-    from primeify.adapters import Adapter, no_builtin_model
-
     if not isinstance(adapter, Adapter):
         raise NoBuiltinModelError(no_builtin_model(adapter.name))
     if weights is None and record is not None:

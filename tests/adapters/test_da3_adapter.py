@@ -195,6 +195,7 @@ BENCH = ["--fractions", "0.5,0.25,0.25", "--frames", "1", "--repeats", "1", "--w
          "--width", "28", "--no-flops", "--min-tokens", "0", "--json"]
 
 
+@pytest.mark.slow
 def test_json_output_of_inspect_eval_and_bench_parses(net, tmp_path, capsys):
     result = subprocess.run([sys.executable, "-m", "primeify", "inspect", "--backbone", "da3", "--json"],
                             capture_output=True, text=True, timeout=300)
@@ -232,6 +233,7 @@ def test_a_checkpoint_file_loads_from_the_command_line_with_preset(net, tmp_path
     assert json.loads(capsys.readouterr().out)["rows"][0]["frames"] == 1
 
 
+@pytest.mark.slow
 def test_convert_takes_a_checkpoint_file_with_preset_and_the_artifact_remembers_it(net, tmp_path, capsys):
     file = tmp_path / "weights.safetensors"
     save_model(net, str(file))

@@ -7,9 +7,9 @@ from torch.testing import assert_close
 import primeify
 from primeify.adapters import get_adapter
 from primeify.analyze.damage import CRITERIA, DAMAGE_METRICS, head_damage, spearman
-from primeify.compare import output_errors, run_under
-from primeify.policy import EXACT, MEAN, StaticPolicy
-from primeify.static import plan_by_damage
+from primeify.evaluate.compare import output_errors, run_under
+from primeify.layers.policy import EXACT, MEAN, StaticPolicy
+from primeify.model.static import plan_by_damage
 
 
 def test_spearman_against_the_closed_form_and_with_ties():
@@ -63,7 +63,7 @@ def test_the_damage_plan_spends_its_exact_heads_where_the_damage_is_largest(tiny
     got = {(path, i) for path, modes in plan.items() for i, m in enumerate(modes) if m == int(EXACT)}
     assert got == chosen and summary["heads"]["exact"] == budget
     assert summary["heads"]["mean"] == len(heads) - budget  # the only measured cheap mode
-    primeify.static.apply_plan(model, plan)  # a plan the model takes
+    primeify.model.static.apply_plan(model, plan)  # a plan the model takes
     primeify.set_policy(model, "exact")
     with pytest.raises(ValueError, match="exact_share"):
         plan_by_damage(report, exact_share=1.5)

@@ -8,14 +8,14 @@ from torch.testing import assert_close
 
 import primeify
 from primeify.adapters import get_adapter
-from primeify.attention import PrimeAttention
 from primeify.bench import LayerBenchResult, bench_layer, format_layer_bench
 from primeify.bench.floor import FloorAttention
 from primeify.bench.layer import crossover, loglog_slopes
 from primeify.cli import main
-from primeify.policy import EXACT, MEAN, SURROGATE
-from primeify.reference import ReferenceAttention, grid_positions
-from primeify.spec import AttentionSpec
+from primeify.layers.attention import PrimeAttention
+from primeify.layers.policy import EXACT, MEAN, SURROGATE
+from primeify.layers.reference import ReferenceAttention, grid_positions
+from primeify.layers.spec import AttentionSpec
 
 
 def _reference_layer(qk_norm: bool, rope: bool) -> PrimeAttention:
@@ -81,7 +81,7 @@ def test_a_sweep_has_a_row_per_token_count_with_the_fixed_mix(monkeypatch):
 
 
 def test_the_probe_column_runs_the_probe_criterion_at_the_fixed_mix_s_exact_share():
-    from primeify.policy import STRIDED
+    from primeify.layers.policy import STRIDED
 
     rows = bench_layer([64, 128], dim=32, heads=8, fractions=(0.5, 0.25, 0.25), warmup=0, repeats=1, probe=True)
     for r in rows:
@@ -147,7 +147,7 @@ def test_the_cli_refuses_no_repeats(capsys):
 
 def test_the_scaling_plot_is_written(tmp_path):
     pytest.importorskip("matplotlib")
-    from primeify.plots import plot_layer_scaling
+    from primeify.cli.plots import plot_layer_scaling
 
     rows = [_row(n, 1e-8 * n**2, 3e-5 * n, 2e-5 * n) for n in (1024, 2048)]
     rows.append(_row(4096, None, None, None, "out of memory (RuntimeError)"))

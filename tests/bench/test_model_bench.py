@@ -89,6 +89,7 @@ def test_the_floor_runs_the_exact_heads_prime_used_and_the_mix_is_reported(monke
     assert "50/25/25" in format_model_bench([row])
 
 
+@pytest.mark.slow
 def test_cpu_peak_memory_is_measured_in_a_fresh_process_and_grows_with_frames():
     from primeify.bench.peak import peak_in_subprocess
 
@@ -136,6 +137,7 @@ def test_auto_dtype_is_bfloat16_only_where_the_hardware_runs_it_natively(monkeyp
     assert dtypes.resolve_dtype("bfloat16", "cpu")[0] == torch.bfloat16
 
 
+@pytest.mark.slow
 def test_bench_gives_a_table_per_dtype_with_memory_from_fresh_processes(capsys):
     import json
 
@@ -168,6 +170,7 @@ def test_merging_rows_time_merging_alone_and_before_prime_at_the_asked_ratio():
     assert "merge" in format_model_bench([row]).splitlines()[0]
 
 
+@pytest.mark.slow
 def test_the_memory_curve_goes_on_for_each_variant_until_its_process_fails(monkeypatch, capsys):
     import json
 
@@ -197,7 +200,7 @@ def test_the_memory_curve_goes_on_for_each_variant_until_its_process_fails(monke
 
 
 def test_the_static_row_runs_prime_frozen_to_the_modes_it_routed_and_gives_the_policy_back():
-    from primeify.policy import FixedPolicy, StaticPolicy
+    from primeify.layers.policy import FixedPolicy, StaticPolicy
 
     adapter = get_adapter("vggt")
     model = primeify.wrap(adapter.tiny_model(), "vggt")

@@ -57,7 +57,7 @@ def test_an_error_of_the_os_is_a_runtime_failure(monkeypatch, capsys):
     def full(*args):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "recipes")
 
-    monkeypatch.setattr("primeify.recipe.list_recipes", full)
+    monkeypatch.setattr("primeify.pipeline.recipe.list_recipes", full)
     assert main(["recipes", "list"]) == 1
     assert "No space left on device" in reported(capsys)
 
@@ -69,7 +69,7 @@ def test_a_plain_exception_inside_a_command_is_a_bug_and_propagates(bug, monkeyp
     def broken(*args):
         raise bug
 
-    monkeypatch.setattr("primeify.recipe.list_recipes", broken)
+    monkeypatch.setattr("primeify.pipeline.recipe.list_recipes", broken)
     with pytest.raises(type(bug), match="bug"):
         main(["recipes", "list"])
     assert "primeify: error" not in capsys.readouterr().err
@@ -79,13 +79,13 @@ def test_a_bug_in_inspect_propagates(monkeypatch):
     def broken(*args):
         raise TypeError("bug")
 
-    monkeypatch.setattr("primeify.inspection.inspect", broken)
+    monkeypatch.setattr("primeify.model.inspection.inspect", broken)
     with pytest.raises(TypeError, match="bug"):
         main(["inspect", "--backbone", "vggt"])
 
 
 def test_the_console_shows_a_bugs_traceback_and_exits_1():
-    code = ("import sys, primeify.recipe as recipe\n"
+    code = ("import sys, primeify.pipeline.recipe as recipe\n"
             "def broken(): raise ValueError('bug')\n"
             "recipe.list_recipes = broken\n"
             "from primeify.cli import main\n"

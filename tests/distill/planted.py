@@ -22,8 +22,8 @@ Heads of 8 channels, attention logits q.k / sqrt(8):
 import torch
 from torch import Tensor, nn
 
-from primeify.policy import EXACT, MEAN, SURROGATE
-from primeify.reference import ReferenceAttention
+from primeify.layers.policy import EXACT, MEAN, SURROGATE
+from primeify.layers.reference import ReferenceAttention
 
 FRAMES, PATCH, SIDE, SPECIAL = 3, 7, 42, 5
 DIM, HEADS, HEAD_DIM = 48, 6, 8

@@ -13,7 +13,7 @@ import primeify
 from primeify import CheckpointError
 from primeify.distill.checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint
 from primeify.distill.trainer import Distiller
-from primeify.recipe import validate_recipe
+from primeify.pipeline.recipe import validate_recipe
 
 
 class Tokens(torch.utils.data.Dataset):

@@ -12,9 +12,9 @@ from torch.utils.data import DataLoader
 
 import primeify
 from primeify.adapters import get_adapter
-from primeify.convert import build_datasets
 from primeify.distill.trainer import Distiller, _Images, _stack
-from primeify.recipe import validate_recipe
+from primeify.pipeline.convert import build_datasets
+from primeify.pipeline.recipe import validate_recipe
 
 
 class Tokens(torch.utils.data.Dataset):

@@ -6,8 +6,8 @@ from planted import FRAMES, PLANTED_MODES, SIDE, PlantedTeacher
 import primeify
 from primeify.data.synthetic import SyntheticScenes
 from primeify.distill.trainer import Distiller
-from primeify.policy import SURROGATE
-from primeify.recipe import validate_recipe
+from primeify.layers.policy import SURROGATE
+from primeify.pipeline.recipe import validate_recipe
 
 
 def per_head_errors(layer, x):

@@ -6,7 +6,7 @@ from helpers import GLOBAL_TARGETS, TinyAlternating
 
 import primeify
 from primeify.distill.trainer import Distiller
-from primeify.recipe import validate_recipe
+from primeify.pipeline.recipe import validate_recipe
 
 
 def tokens_dataset(n=4):

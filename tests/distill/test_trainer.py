@@ -27,9 +27,20 @@ def assert_same_weights(a, b, atol=1e-6):
         assert_close(a[key], b[key], atol=atol, rtol=0, msg=key)
 
 
+# The runs that both loader settings are compared with, each made once for the module.
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    return run(tmp_path_factory.mktemp("uninterrupted"), "--steps", "8")  # read on the training thread
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    return run(tmp_path_factory.mktemp("one"), "--steps", "4")  # with the default dropout, drawn per sample
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", ["0", "2"])
-def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path, workers):
-    reference = run(tmp_path / "uninterrupted", "--steps", "8")  # read on the training thread
+def test_resume_after_sigkill_ends_with_the_same_weights(uninterrupted, tmp_path, workers):
     out, temp = tmp_path / "killed", tmp_path / "killed-temp"
     temp.mkdir()  # a killed process cannot remove the temp folder (pymp-*) its loader workers made: keep it here
     proc = subprocess.Popen([sys.executable, str(SCRIPT), str(out), "--steps", "8", "--step-delay", "0.2",
@@ -43,21 +54,21 @@ def test_resume_after_sigkill_ends_with_the_same_weights(tmp_path, workers):
     proc.wait()
     assert not (out / "final.safetensors").exists()
     resumed = run(out, "--steps", "8", "--resume", "latest", "--workers", workers)
-    assert_same_weights(resumed, reference)
+    assert_same_weights(resumed, uninterrupted)
     lines = (out / "log.jsonl").read_text().splitlines()
     assert len(lines) == 8 + 4  # each step logged once, even the replayed ones
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", ["0", "2"])
-def test_two_gloo_processes_match_one_on_the_same_global_batch(tmp_path, workers):
+def test_two_gloo_processes_match_one_on_the_same_global_batch(one_process, tmp_path, workers):
     if shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists():
         pytest.fail("torchrun (from torch) is missing")
     torchrun = str(Path(sys.executable).parent / "torchrun")
-    one = run(tmp_path / "one", "--steps", "4")  # with the default dropout, drawn per sample
     two = run(tmp_path / "two", "--steps", "4", "--workers", workers,  # each process reads its share of the batch
               launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
     assert (tmp_path / "two" / "processes.txt").read_text() == "2"  # really one run on two processes
-    assert_same_weights(two, one, atol=1e-5)  # up to the float rounding of gloo's gradient all-reduce
+    assert_same_weights(two, one_process, atol=1e-5)  # up to the float rounding of gloo's gradient all-reduce
 
 
 def test_resume_latest_without_checkpoint_is_a_clear_error(tmp_path):

@@ -18,7 +18,7 @@ from helpers import GLOBAL_TARGETS, TinyAlternating  # noqa: E402
 
 import primeify  # noqa: E402
 from primeify.distill.trainer import Distiller  # noqa: E402
-from primeify.recipe import validate_recipe  # noqa: E402
+from primeify.pipeline.recipe import validate_recipe  # noqa: E402
 
 
 class Tokens(torch.utils.data.Dataset):

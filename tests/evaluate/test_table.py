@@ -7,7 +7,7 @@ import primeify
 from primeify.adapters import get_adapter
 from primeify.data.synthetic import SyntheticScenes
 from primeify.evaluate.table import ROWS, fidelity_table, format_fidelity_table
-from primeify.static import apply_plan
+from primeify.model.static import apply_plan
 
 
 def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():

@@ -8,7 +8,7 @@ import torch
 from torch.testing import assert_close
 
 from primeify.distill.checkpoint import load_checkpoint
-from primeify.recipe import RecipeError
+from primeify.pipeline.recipe import RecipeError
 from primeify.teachers.config import build_model, teacher_config
 from primeify.teachers.trainer import TeacherTrainer, total_steps, views_for_step
 

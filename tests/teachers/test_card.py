@@ -73,7 +73,7 @@ def test_a_folder_without_a_card_is_not_taken_for_a_teacher(tmp_path):
 
 
 def test_a_card_that_predates_a_model_option_builds_the_model_it_was_trained_as(tmp_path, monkeypatch):
-    from primeify.recipe import Field
+    from primeify.pipeline.recipe import Field
     from primeify.teachers import config
 
     cfg = teacher_config("pi3", [*TINY, "model.stem_convs=1"])

@@ -2,7 +2,7 @@
 
 import pytest
 
-from primeify.recipe import RecipeError
+from primeify.pipeline.recipe import RecipeError
 from primeify.teachers.config import build_model, teacher_config
 
 

@@ -87,6 +87,7 @@ def test_a_shipped_teacher_s_name_starts_a_run_from_it(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_from_a_teacher_gives_the_same_weights(first, tmp_path):
     run = ["teacher", "train", "--backbone", "vggt", *TINY, "train.steps=16", f"train.init={first}"]
     reference = tmp_path / "whole"

@@ -16,6 +16,7 @@ from primeify.teachers.trainer import total_steps, training_batch
 BACKBONES = ["vggt", "pi3"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_the_shipped_teacher_reaches_its_card_and_the_accuracy_floors(backbone):
     model, card = load_teacher(shipped_teacher_dir(backbone), backbone)

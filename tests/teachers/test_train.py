@@ -58,6 +58,7 @@ def test_a_run_writes_weights_card_config_and_log(reference):
     assert f"({machine['cpu']}, {machine['threads']} threads)" in result.stdout
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_gives_the_same_weights_and_logs_each_step_once(reference, tmp_path):
     out = tmp_path / "killed"
     kill_at_checkpoint([*COMMAND, "--out", str(out), *TINY, "train.steps=24"], out, 4)
@@ -68,6 +69,7 @@ def test_resume_after_sigkill_gives_the_same_weights_and_logs_each_step_once(ref
     assert len((out / "train" / "log.jsonl").read_text().splitlines()) == 24
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_give_the_weights_of_one(reference, tmp_path):
     torchrun = str(Path(sys.executable).parent / "torchrun")
     launcher = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "primeify", "teacher", "train",
@@ -81,6 +83,7 @@ def test_two_gloo_processes_give_the_weights_of_one(reference, tmp_path):
     assert_same(final_weights(tmp_path / "two", 24), final_weights(reference[0], 24), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_held_out_scores_during_training_are_the_checkpoints_and_change_no_weight(reference, tmp_path):
     out = tmp_path / "scored"
     train(out, "train.steps=24", "train.eval_every=12", "train.eval_views=2", "train.eval_scenes=1")
@@ -108,6 +111,7 @@ def test_a_second_run_into_the_same_folder_is_refused(reference, capsys):
     assert "already holds a run" in capsys.readouterr().err and (reference[0] / "card.json").is_file()
 
 
+@pytest.mark.slow
 def test_correspondence_supervision_adds_its_term_and_trains_the_global_heads(tmp_path):
     short = ["train.steps=2", "train.checkpoint_every=2"]
     train(tmp_path / "plain", *short)

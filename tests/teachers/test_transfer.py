@@ -5,7 +5,7 @@ import torch
 from torch.testing import assert_close
 
 from primeify.errors import TeacherError
-from primeify.recipe import RecipeError
+from primeify.pipeline.recipe import RecipeError
 from primeify.teachers.card import save_teacher
 from primeify.teachers.config import build_model, teacher_config
 from primeify.teachers.transfer import initial_weights, pi3_to_vggt

@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from primeify.recipe import RecipeError
+from primeify.pipeline.recipe import RecipeError
 from primeify.teachers.config import build_model, teacher_config
 from primeify.twins.pi3 import LinearPts3d
 from primeify.twins.refine import PixelRefine

@@ -24,7 +24,7 @@ from typing import Any, cast
 
 from torch import Tensor, nn
 
-from .errors import UnsupportedModuleError
+from ..errors import UnsupportedModuleError
 
 __all__ = ["AttentionSpec", "BoundCall"]
 

@@ -20,20 +20,25 @@ from accelerate import PartialState
 from torch import Tensor, nn
 from torch.utils.data import Subset
 
-from . import export, gate
-from .calibrate import apply_point, calibrate_probe_budget, calibrate_thresholds, choose, explore
-from .compare import add_counts, heads_per_mode, output_errors, run_under
-from .errors import InputError, InputNotFoundError
-from .gate import AutoGate
+from ..adapters import Adapter, SurgeryAdapter, get_adapter, list_backbones
+from ..data.folders import ImageSequences
+from ..data.synthetic import SyntheticScenes
+from ..distill.trainer import Distiller
+from ..errors import InputError, InputNotFoundError
+from ..evaluate.calibrate import apply_point, calibrate_probe_budget, calibrate_thresholds, choose, explore
+from ..evaluate.compare import add_counts, heads_per_mode, output_errors, run_under
+from ..layers import gate
+from ..layers.gate import AutoGate
+from ..model import export
+from ..model.surgery import apply_probe_budget, apply_thresholds, prime_layers, set_policy, share_gate, wrap
+from ..seeds import derive_seed
+from ..teachers.card import read_card, shipped_teacher_dir
+from ..teachers.source import resolve_teacher
 from .recipe import RecipeError, dump_recipe, load_recipe, merge, parse_overrides, validate_recipe
 from .runs import RUN_RECORD, RunFolder, refuse_changes
-from .seeds import derive_seed
-from .surgery import apply_probe_budget, apply_thresholds, prime_layers, set_policy, share_gate, wrap
-from .teachers.source import resolve_teacher
 
 if TYPE_CHECKING:
-    from .adapters import Adapter, SurgeryAdapter
-    from .data import SizedDataset
+    from ..data import SizedDataset
 
 __all__ = ["convert", "format_summary", "build_datasets", "size_problem", "held_out_split", "held_out_report"]
 
@@ -45,16 +50,12 @@ def build_datasets(adapter: Adapter, data: dict[str, Any], seed: int,
                    log: Callable[[str], None] = print) -> tuple[SizedDataset, SizedDataset | None, list[str]]:
     """(train, held-out, skipped files) from the recipe's ``data`` section; held-out scenes are never trained on."""
     if data["source"] == "synthetic":
-        from .data.synthetic import SyntheticScenes
-
         p = adapter.patch_size  # render straight at a size the backbone takes: multiples of its patch
         height, width = max(p, round(data["height"] / p) * p), max(p, round(data["width"] / p) * p)
         train = SyntheticScenes(data["num_scenes"], data["views"], height, width, seed=seed)
         held = derive_seed("held-out-scenes", seed=seed)  # never another run's training seed, as seed + 1 would be
         val = SyntheticScenes(data["val_samples"], data["views"], height, width, seed=held) if data["val_samples"] else None
         return train, val, []
-    from .data.folders import ImageSequences
-
     full = ImageSequences(data["path"], data["views"], sampling=data["sampling"], stride=data["stride"], seed=seed,
                           preprocess=adapter.preprocess, check_size=functools.partial(size_problem, adapter))
     train_idx, val_idx = held_out_split(full.samples, data["val_samples"], log)
@@ -126,8 +127,6 @@ def held_out_report(model: nn.Module, forward: Callable, dataset: SizedDataset, 
 def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | None, extra: Sequence[str],
             demo: bool) -> dict[str, Any]:
     """The recipe the run uses: resolved anew, or, on --resume, the saved one with only allowed changes."""
-    from primeify.adapters import list_backbones
-
     name = recipe or ("demo" if demo else backbone)
     if mode != "resume":
         return load_recipe(name, extra, backbone=backbone, backbones=list_backbones())
@@ -143,8 +142,6 @@ def _recipe(folder: RunFolder, mode: str, backbone: str, recipe: str | Path | No
 
 def _teacher_size(backbone: str) -> list[str]:
     """The demonstration renders its scenes at the shipped teacher's own resolution (the recipe's without one)."""
-    from .teachers.card import read_card, shipped_teacher_dir
-
     folder = shipped_teacher_dir(backbone)
     if folder is None:
         return []
@@ -171,11 +168,9 @@ def convert(backbone: str, out: str | Path, *, weights: str | Path | None = None
             overwrite: bool = False, preset: str | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Distil ``backbone`` into a Prime artifact in ``out``; returns the summary (also in summary.json).
 
-    Every input is checked before ``out`` changes; see `primeify.runs` for what --resume and --overwrite keep.
+    Every input is checked before ``out`` changes; see `primeify.pipeline.runs` for what --resume and --overwrite keep.
     ``preset``: the Depth Anything 3 preset of a ``weights`` file that does not name its own.
     """
-    from primeify.adapters import get_adapter
-
     began = time.perf_counter()
     adapter = get_adapter(backbone, preset=preset)
     folder = RunFolder(out, RUN_FILES, RESULTS, f"primeify convert --backbone {backbone}")
@@ -242,8 +237,6 @@ def _distil(adapter: Adapter, model: nn.Module, cfg: dict[str, Any], train: Size
     else:
         mix = (export_cfg["mean_fraction"], max(0.0, 1.0 - export_cfg["mean_fraction"] - exact), min(1.0, exact))
     share_gate(model, AutoGate(folder.out / gate.CACHE_NAME, mix, log=log))
-
-    from .distill.trainer import Distiller
 
     # convert() has refused calibrated thresholds and fidelity floors without held-out samples (val).
     def before_stage(stage: str) -> None:  # stage 2 trains its soft gates at the thresholds that will be exported

@@ -18,11 +18,12 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from .errors import InputError
-from .policy import COST_RANK, MODE_NAMES, Mode, StaticPolicy  # StaticPolicy lives with the other policies
+from ..errors import InputError
+from ..layers.policy import COST_RANK, MODE_NAMES, Mode, StaticPolicy  # StaticPolicy lives with the other policies
+from .surgery import min_tokens_set_to, prime_layers, temporary_policy
 
 if TYPE_CHECKING:
-    from .attention import PrimeAttention
+    from ..layers.attention import PrimeAttention
 
 __all__ = ["StaticPolicy", "mode_statistics", "derive_plan", "plan_by_damage", "format_plan", "apply_plan", "plan_on"]
 
@@ -124,8 +125,6 @@ def format_plan(summary: dict[str, Any]) -> str:
 def apply_plan(model: nn.Module, plan: dict[str, tuple[int, ...]]) -> nn.Module:
     """Give every Prime layer of ``model`` its static plan and run it (`set_policy(model, "static")`); every layer
     is checked before any changes."""
-    from .surgery import prime_layers
-
     layers = prime_layers(model, required=True)
     if sorted(plan) != sorted(layers):
         raise InputError(f"the plan names {sorted(plan)[:3]}..., the model's layers are {sorted(layers)[:3]}...")
@@ -143,8 +142,6 @@ def plan_on(forward: Callable[[nn.Module, Tensor], object], model: nn.Module, sa
     """The static plan of ``model``'s routed policy on ``samples`` (image batches, of several lengths for a plan that
     holds across lengths): `mode_statistics` under `temporary_policy(model, "routed")` with no ``min_tokens`` gate (the
     routers' decisions at every length), then `derive_plan`."""
-    from .surgery import min_tokens_set_to, prime_layers, temporary_policy
-
     layers = prime_layers(model, required=True)
     # min_tokens 0: a sample shorter than the gate would run every head exact and record nothing of its routing
     with torch.inference_mode(), temporary_policy(model, "routed"), min_tokens_set_to(layers.values(), 0):

@@ -24,14 +24,14 @@ from typing import TYPE_CHECKING, Any, cast
 import torch
 from torch import Tensor, nn
 
+from ..errors import InputError
+from ..layers.policy import ProbePolicy
+from ..model.surgery import apply_probe_budget, apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
 from .compare import add_counts, heads_per_mode, run_under
-from .errors import InputError
-from .evaluate.metrics import depth_metrics, pose_metrics
-from .policy import ProbePolicy
-from .surgery import apply_probe_budget, apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
+from .metrics import depth_metrics, pose_metrics
 
 if TYPE_CHECKING:
-    from .adapters import Adapter
+    from ..adapters import Adapter
 
 __all__ = ["TARGETS", "CANDIDATES", "parse_targets", "collect_saliencies", "collect_probe_errors", "budget_for",
            "calibrate_probe_budget", "thresholds_for", "calibrate_thresholds", "criterion_of", "apply_point", "explore",

@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ..files import write_json
+
 if TYPE_CHECKING:
     from .attention import PrimeAttention
 
@@ -82,7 +84,7 @@ class AutoGate:
 
     def _measure(self, layer: PrimeAttention, dim: int, heads: int, device: torch.device,
                  dtype: torch.dtype) -> tuple[int, dict[str, Any]]:
-        from .bench.layer import bench_layer
+        from ..bench.layer import bench_layer
 
         qk_norm = getattr(layer.base, "q_norm", None) is not None
         rope = getattr(layer.base, "rope", None) is not None
@@ -119,8 +121,6 @@ class AutoGate:
     def _write(self, key: str, record: dict[str, Any]) -> None:
         if self.cache is None:
             return
-        from .files import write_json
-
         try:
             write_json(self.cache, {**self._read(), key: record})
         except OSError:  # a read-only artifact: the measurement is kept in memory

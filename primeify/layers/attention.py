@@ -4,7 +4,9 @@ Per layer: q, k, v once (through the backbone's spec) -> router saliencies (and,
 policy, each cheap mode's error estimated at a few exact rows) -> a mode per (sample, head) from the
 policy -> each mode batched over all of its pairs (one SDPA call for every exact head, one over the
 kept keys for every strided head, one batched surrogate, one reduction for the mean heads) -> heads
-merged in their original order -> the original output projection.
+merged in their original order -> the original output projection. The policy does the routing itself
+(`Policy.route`, calling back into this layer's router, modes and checks); ``forward`` only applies the
+``min_tokens`` gate of gated policies, records the modes and projects the merged heads.
 
 The original module is kept, untouched, as ``base``: the ``exact`` policy (and any input shorter
 than ``min_tokens``) calls it, so its output is the original's whatever the spec models, and
@@ -19,30 +21,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..errors import InputError, NonFiniteInputError
+from ..seeds import derive_seed
 from .config import PrimeConfig, check_thresholds
-from .errors import InputError, NonFiniteInputError
 from .gate import AUTO, LADDER, AutoGate
 from .passthrough import PassThrough
-from .policy import (
-    EXACT,
-    MEAN,
-    PROBED,
-    STRIDED,
-    SURROGATE,
-    ExactPolicy,
-    FixedPolicy,
-    LayerPolicy,
-    Policy,
-    ProbePolicy,
-    RoutedPolicy,
-    SoftPolicy,
-    StaticPolicy,
-    Thresholds,
-)
+from .policy import EXACT, MEAN, ORIGINAL, PROBED, STRIDED, SURROGATE, ExactPolicy, Policy, StaticPolicy, Thresholds
 from .probe import exact_rows, projected_error
 from .router import HeadRouter
-from .seeds import derive_seed
-from .spec import AttentionSpec
+from .spec import AttentionSpec, BoundCall
 from .strided import strided_keys
 from .surrogate import SurrogateAttention
 from .tuned import TunedProjections
@@ -161,7 +148,7 @@ class PrimeAttention(PassThrough):
         """Run the original attention below ``value`` tokens from the next forward on.
 
         Args:
-            value: the token count from which routing runs (0: always), or ``"auto"`` (`primeify.gate`).
+            value: the token count from which routing runs (0: always), or ``"auto"`` (`primeify.layers.gate`).
 
         Raises:
             ValueError: ``value`` is negative or another word; nothing has changed.
@@ -197,61 +184,22 @@ class PrimeAttention(PassThrough):
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         x, call = self.spec.bind(args, kwargs)
         B, N, C = x.shape
-        gated = isinstance(self.policy, (RoutedPolicy, FixedPolicy, StaticPolicy)) or (
-            isinstance(self.policy, ProbePolicy) and not self.policy.observe)
-        short = gated and N < self.gate(x)
-        if isinstance(self.policy, ExactPolicy) or short:  # too few tokens for routing to pay
-            s = None
-            if getattr(self.policy, "observe", False):  # the routers' saliencies beside the original's output
-                q, k, _ = self.spec.qkv(self.routed_base, x, call)  # (B, H, N, d)
-                s = self._saliency(self.router(q, k)[1], N)  # (B, H)
-            self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
+        policy: Policy = self.policy
+        if policy.gated and N < self.gate(x):  # too few tokens for routing to pay
+            policy = ORIGINAL
+        y, modes, saliency = policy.route(self, x, call)  # the policy computes the modes and the heads (`Policy`)
+        self._record(modes, saliency)
+        if y is None:
             return self.base(*args, **kwargs)  # the original module itself: exact means exact
-        self.spec.check_routable(call, self.path)
-        q, k, v = self.spec.qkv(self.routed_base, x, call)  # (B, H, N, d) each
-        mask = self.spec.mask(call)
-        if isinstance(self.policy, StaticPolicy):  # a frozen plan: no routing decision, no saliency
-            self._check_routable(mask)
-            y = self._static(q, k, v, self.policy)
-            if not torch.compiler.is_compiling():  # a data-dependent check: outside compiled graphs only
-                # Every mode mixes all tokens (a mean, a softmax over the keys, the router's pooling), so a NaN or
-                # Inf anywhere reaches the first token's output of every head: (B, H) values, not the whole output.
-                self._check_finite(x, y[:, 0].sum(dim=-1, dtype=torch.float32))
-            self._record(self.policy.assign(B, x.device), None)
-        elif isinstance(self.policy, LayerPolicy):  # e.g. stage 1 of distillation: the policy computes the layer
-            self._check_routable(mask)
-            out, s = self.policy.forward_layer(self, q, k, v)  # (B, H, N, d), (B, H)
-            self._check_finite(x, s)
-            self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), self._saliency(s, N))
-            y = out.transpose(1, 2)  # (B, N, H, d)
-        elif isinstance(self.policy, ProbePolicy):  # the measured criterion: estimated errors decide
-            self._check_routable(mask)
-            # The router runs only where a surrogate may need its routing vector as context.
-            r, s = self.router(q, k) if "surrogate" in self.policy.cheap else (None, None)  # (B, H, N), (B, H)
-            errors = self.probe_errors(q, k, v, r, self.policy.rows, self.policy.cheap)  # (B, H, 3)
-            self._check_finite(x, errors[..., PROBED.index(self.policy.cheap[0])])
-            self.last_probe_errors = errors
-            s = None if s is None else self._saliency(s, N)
-            if self.policy.observe:  # the original output, the estimates recorded
-                self._record(torch.full((B, self.num_heads), EXACT, dtype=torch.long, device=x.device), s)
-                return self.base(*args, **kwargs)
-            modes = self.policy.assign(errors, self._probe_budget)
-            y = self._routed(q, k, v, r, modes)
-            self._record(modes, s)
-        else:
-            self._check_routable(mask)
-            r, s = self.router(q, k)  # (B, H, N), (B, H)
-            self._check_finite(x, s)
-            s = self._saliency(s, N)
-            if isinstance(self.policy, SoftPolicy):
-                y = self._soft(q, k, v, r, self.policy.weights(s, self.thresholds))
-                modes = self.policy.assign(s, self.thresholds)
-            else:
-                modes = (self.policy.assign(s, self.thresholds) if isinstance(self.policy, RoutedPolicy)
-                         else self.policy.assign(s, layer=self.path))
-                y = self._routed(q, k, v, r, modes)
-            self._record(modes, s)
         return self.spec.project(self.routed_base, y.reshape(B, N, C))
+
+    def routed_qkv(self, x: Tensor, call: BoundCall) -> tuple[Tensor, Tensor, Tensor]:
+        """q, k, v (B, H, N, d) each of the routed path, for the input ``x`` (B, N, C) of a call whose arguments it
+        can honour: `UnsupportedModuleError` for an argument it cannot, NotImplementedError for a mask."""
+        self.spec.check_routable(call, self.path)
+        q, k, v = self.spec.qkv(self.routed_base, x, call)
+        self._check_routable(self.spec.mask(call))
+        return q, k, v
 
     @property
     def routed_base(self) -> Any:
@@ -264,7 +212,7 @@ class PrimeAttention(PassThrough):
         return s * tokens if self.config.saliency == "relative" else s
 
     def strided_keys(self, tokens: int, device: torch.device) -> tuple[Tensor, Tensor]:
-        """The strided mode's kept keys (K,) and logit biases (K,) at ``tokens`` tokens (`primeify.strided`), by the
+        """The strided mode's kept keys (K,) and logit biases (K,) at ``tokens`` tokens (`primeify.layers.strided`), by the
         frame layout of the current forward where the model's adapter gives it."""
         per_frame, special = self.frame_layout or (None, 0)
         return strided_keys(tokens, self.config.key_stride, per_frame, special, device)
@@ -272,7 +220,7 @@ class PrimeAttention(PassThrough):
     def probe_errors(self, q: Tensor, k: Tensor, v: Tensor, r: Tensor | None, rows: int = PrimeConfig.probe_rows,
                      modes: tuple[str, ...] = PROBED) -> Tensor:
         """Estimated errors (B, H, 3) of mean pooling, the surrogate and the strided mode (`PROBED` order) at
-        ``rows`` exact probe rows per head, as shares of the layer's output energy (`primeify.probe`); a mode not
+        ``rows`` exact probe rows per head, as shares of the layer's output energy (`primeify.layers.probe`); a mode not
         in ``modes`` is not estimated (inf).
 
         Args:

@@ -18,8 +18,8 @@ from typing import Any
 
 import yaml
 
-from .config import BOUNDS, CHOICES, PrimeConfig
-from .errors import PrimeifyError
+from ..errors import PrimeifyError
+from ..layers.config import BOUNDS, CHOICES, PrimeConfig
 
 __all__ = ["RecipeError", "Field", "SCHEMA_VERSION", "load_recipe", "validate_recipe", "validate_schema", "list_recipes",
            "parse_overrides", "merge", "dump_recipe"]
@@ -61,7 +61,7 @@ def _stage(epochs: int, lr: float) -> dict[str, Field]:
 
 # The recipe's own defaults where they differ from PrimeConfig's (which `wrap` uses as they are): a recipe
 # converts a real model, where exact attention is cheaper than routing below a length that depends on the
-# device (`primeify.gate` measures it where the artifact runs), relative thresholds hold across sequence
+# device (`primeify.layers.gate` measures it where the artifact runs), relative thresholds hold across sequence
 # lengths, and heads are chosen by the errors measured at probe rows, which the router's saliency does not
 # predict on models that compare views (docs/criteria.md).
 RECIPE_SURGERY_DEFAULTS = {"min_tokens": "auto", "saliency": "relative", "criterion": "probe"}

@@ -20,8 +20,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .distill.checkpoint import latest_checkpoint
-from .errors import InputError, InputNotFoundError, RunExistsError
+from ..distill.checkpoint import latest_checkpoint
+from ..errors import InputError, InputNotFoundError, RunExistsError
 from .recipe import RecipeError
 
 __all__ = ["RunFolder", "flatten", "changed_keys", "refuse_changes", "MAY_CHANGE_ON_RESUME", "REPLACED", "RUN_RECORD"]

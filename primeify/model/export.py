@@ -26,13 +26,15 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .attention import PrimeAttention
-from .config import PrimeConfig, check_thresholds
-from .errors import ArtifactError
-from .files import atomic_write, write_json
-from .policy import MODE_NAMES, ProbePolicy, RoutedPolicy, StaticPolicy, make_policy
+from ..errors import ArtifactError
+from ..files import atomic_write, write_json
+from ..layers.attention import PrimeAttention
+from ..layers.config import PrimeConfig, check_thresholds
+from ..layers.policy import MODE_NAMES, ProbePolicy, RoutedPolicy, StaticPolicy, make_policy
+from ..version import __version__
+from .state import WrapState, check_not_merged, prime_layers
 
-__all__ = ["save", "load", "read_artifact", "write_thresholds", "write_probe_budget", "write_static_plan", "Artifact",
+__all__ = ["save", "read_artifact", "write_thresholds", "write_probe_budget", "write_static_plan", "Artifact",
            "CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION", "WEIGHTS_DTYPE"]
 
 CONFIG_NAME = "primeify_config.json"
@@ -60,8 +62,6 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
     It holds everything that decides how the model runs routed: the build config, each layer's thresholds, probe
     budget and ``min_tokens``, its static plan where every layer has one, and the weights primeify trains (float32).
     """
-    from .surgery import WrapState, check_not_merged, prime_layers
-
     check_not_merged(model, "saved")  # the artifact's targets are the layers' paths without merging
     layers = prime_layers(model, required=True)
     state = cast(WrapState, model.primeify_state)
@@ -75,8 +75,6 @@ def save(model: nn.Module, path: str | Path, *, summary: dict[str, Any] | None =
         # the layer's, or those a routed policy set with its own overrides them with
         tau = layer.policy.routing_thresholds(layer.thresholds) if isinstance(layer.policy, RoutedPolicy) else layer.thresholds
         thresholds[p] = {"tau_low": tau[0], "tau_high": tau[1]}
-    from . import __version__
-
     meta = {
         "format_version": FORMAT_VERSION,
         "primeify_version": __version__,
@@ -116,7 +114,7 @@ class Artifact:
     fingerprint: str
     tensors: dict[str, torch.Tensor]
     summary: dict[str, Any]
-    static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.static`)
+    static_plan: dict[str, tuple[int, ...]] | None = None  # one mode per head per layer (`primeify.model.static`)
 
     @property
     def mix(self) -> tuple[float, float, float, float]:
@@ -230,21 +228,6 @@ def read_artifact(path: str | Path) -> Artifact:
     return artifact
 
 
-def load(model: nn.Module, path: str | Path) -> nn.Module:
-    """Bring an artifact back: wraps a plain model, or loads into an already wrapped one (built with the same
-    config)."""
-    from .surgery import WrapState, check_not_merged, prime_layers, wrap
-
-    check_not_merged(model, "loaded into")
-    layers = prime_layers(model)
-    if not layers:
-        return wrap(model, artifact=path)
-    artifact = read_artifact(path)
-    artifact.check_against(model, cast(WrapState, model.primeify_state).backbone, layers)
-    artifact.load_into(layers)
-    return model
-
-
 def write_thresholds(path: str | Path, tau_low: float, tau_high: float, record: dict[str, Any]) -> None:
     """Write the thresholds (``tau_low``, ``tau_high``) for every layer into the artifact at ``path``, keeping
     ``record`` (how they were chosen) in its summary under ``calibration``; the weights are not touched (a model
@@ -265,7 +248,7 @@ def write_probe_budget(path: str | Path, budget: float, record: dict[str, Any]) 
 
 
 def write_static_plan(path: str | Path, plan: dict[str, tuple[int, ...]] | None, record: dict[str, Any]) -> None:
-    """Write ``plan`` (`primeify.static.derive_plan`) into the artifact at ``path`` as its default policy, keeping
+    """Write ``plan`` (`primeify.model.static.derive_plan`) into the artifact at ``path`` as its default policy, keeping
     ``record`` (how it was derived) in its summary under ``static``; None removes a plan. Weights are untouched."""
     artifact = read_artifact(path)  # checked first: a damaged artifact is not rewritten
     if plan is not None and sorted(plan) != sorted(artifact.targets):

@@ -3,14 +3,14 @@
 Counted per head of N tokens and size d (multiply-adds count two):
 
 - exact: ``4 N^2 d`` (q k^T and the weights times V);
-- strided: ``4 N K d`` over the K kept keys (`primeify.strided`: each frame's special tokens and every
+- strided: ``4 N K d`` over the K kept keys (`primeify.layers.strided`: each frame's special tokens and every
   ``key_stride``-th patch token, so K is about ``N / key_stride`` only where frames are long);
 - mean pooling: ``N d``;
 - surrogate: its context ``r V`` (``2 N d``) and its per-token MLPs over ``[v_i, C]`` (``8 N d h``, hidden h),
   plus the router that gives it ``r``;
 - the router, wherever a decision or a surrogate needs it: gated pooling (``4 N d h_r``, hidden h_r), its logits
   and pooling (``2 N h_r + 2 N d``) and the one-query attention (``2 N d`` and the softmax);
-- the probe of the measured criterion (`primeify.probe`): R exact rows over all keys (``4 R N d``), and the router
+- the probe of the measured criterion (`primeify.layers.probe`): R exact rows over all keys (``4 R N d``), and the router
   on every head only where the surrogate is among its modes (its context).
 
 Routing overhead is included: the saliency criterion runs the router on every head to decide, the probe its rows
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import torch
 
 if TYPE_CHECKING:
-    from .attention import PrimeAttention
+    from ..layers.attention import PrimeAttention
 
 __all__ = ["routing_cost", "layer_cost", "DECISIONS"]
 
@@ -52,7 +52,7 @@ def routing_cost(mix: dict[str, float], tokens: int, head_dim: int, *, router_hi
             router only for surrogate heads).
         probe_rows: R, the probe rows per head of the ``probe`` decision.
         probe_router: the ``probe`` decision also runs every head's router (the surrogate is among its modes).
-        kept_keys: K, the strided mode's keys (`primeify.strided.strided_keys`); None: N / 4.
+        kept_keys: K, the strided mode's keys (`primeify.layers.strided.strided_keys`); None: N / 4.
     """
     if decision not in DECISIONS:
         raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .errors import MissingPackageError
+from ..errors import MissingPackageError
 
 __all__ = ["pyplot", "plot_routing", "plot_latency", "plot_layer_scaling", "plot_head_damage"]
 

@@ -14,8 +14,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .policy import MODE_NAMES
-from .surgery import mode_counts, prime_layers, temporary_policy
+from ..layers.policy import MODE_NAMES
+from ..merging.merging import merged_layers
+from ..model.surgery import mode_counts, prime_layers, temporary_policy
 
 __all__ = ["Pass", "run_under", "output_errors", "relative_error", "add_counts", "heads_per_mode"]
 
@@ -43,8 +44,6 @@ def run_under(forward: Callable[[nn.Module, Tensor], dict[str, Tensor]], model: 
     Each layer's output is taken where the model calls it: around token merging where the model is merged (the
     unmerged tokens, comparable with an unmerged pass's), keyed by the original module's path either way.
     """
-    from .merging import merged_layers  # merging imports the wrapper layers: at call time
-
     layers: dict[str, nn.Module] = {**(merged_layers(model) or prime_layers(model))}
     captured: dict[str, Tensor] = {}
     hooks = [layer.register_forward_hook(lambda m, a, out, p=path: captured.__setitem__(p, out))

@@ -3,51 +3,32 @@
 `wrap` runs every check (backbone, targets, module shapes, artifact) before it changes anything,
 then swaps each target for a `PrimeAttention` holding the original as ``base`` and freezes every
 parameter but the new ones. `unwrap` puts the very same original objects back and restores each
-parameter's ``requires_grad``.
+parameter's ``requires_grad``. `load` brings an artifact back (`primeify.model.export` reads and writes them).
+The state a wrapped model carries is `primeify.model.state`'s.
 """
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 import torch
 from torch import nn
-from torch.utils.hooks import RemovableHandle
 
-from .attention import PrimeAttention
-from .config import PrimeConfig
-from .errors import AlreadyWrappedError, InputError, MergingError, NotWrappedError
-from .gate import CACHE_NAME, AutoGate
-from .policy import MODE_NAMES, Policy, StaticPolicy, make_policy
+from ..adapters import Adapter, find_targets
+from ..errors import AlreadyWrappedError, InputError, NotWrappedError
+from ..layers.attention import PrimeAttention
+from ..layers.config import PrimeConfig, check_thresholds
+from ..layers.gate import CACHE_NAME, AutoGate
+from ..layers.policy import MODE_NAMES, Policy, StaticPolicy, make_policy
+from .export import read_artifact
+from .state import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
 
-if TYPE_CHECKING:
-    from primeify.adapters import Adapter
-
-__all__ = ["wrap", "unwrap", "set_policy", "temporary_policy", "apply_thresholds", "apply_probe_budget", "routing_report",
-           "mode_counts", "format_routing_report", "prime_layers", "share_gate", "min_tokens_set_to", "replace_module",
-           "check_not_merged", "MERGE_STATE"]
-
-
-@dataclass
-class WrapState:
-    """What `unwrap` and `save` need to know, kept on the model as ``model.primeify_state``."""
-
-    backbone: str
-    config: PrimeConfig
-    requires_grad: dict[str, bool]
-    hooks: list[RemovableHandle] = field(default_factory=list)  # the model's hooks wrap added; unwrap removes them
-
-
-def prime_layers(model: nn.Module, *, required: bool = False) -> dict[str, PrimeAttention]:
-    """The PrimeAttention layers of ``model`` by path, in module order (``required``: `NotWrappedError` if none)."""
-    layers = {name: m for name, m in model.named_modules() if isinstance(m, PrimeAttention)}
-    if required and not layers:
-        raise NotWrappedError(f"{type(model).__name__} holds no PrimeAttention layer; call primeify.wrap(model) first")
-    return layers
+__all__ = ["wrap", "unwrap", "load", "set_policy", "temporary_policy", "apply_thresholds", "apply_probe_budget",
+           "routing_report", "mode_counts", "format_routing_report", "prime_layers", "share_gate", "min_tokens_set_to",
+           "replace_module", "check_not_merged", "MERGE_STATE"]
 
 
 def wrap(
@@ -71,10 +52,6 @@ def wrap(
         ArtifactError: before anything in ``model`` has changed.
         MergingError: the model is token-merged (`primeify.merge_tokens`): wrap first, then merge.
     """
-    from primeify.adapters import Adapter, find_targets
-
-    from .export import read_artifact
-
     check_not_merged(model, "wrapped")  # merging goes around the wrapped layers, not inside them
     if prime_layers(model) or hasattr(model, "primeify_state"):
         raise AlreadyWrappedError(
@@ -149,6 +126,19 @@ def unwrap(model: nn.Module) -> nn.Module:
     return model
 
 
+def load(model: nn.Module, path: str | Path) -> nn.Module:
+    """Bring an artifact back: wraps a plain model, or loads into an already wrapped one (built with the same
+    config)."""
+    check_not_merged(model, "loaded into")
+    layers = prime_layers(model)
+    if not layers:
+        return wrap(model, artifact=path)
+    artifact = read_artifact(path)
+    artifact.check_against(model, cast(WrapState, model.primeify_state).backbone, layers)
+    artifact.load_into(layers)
+    return model
+
+
 def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     """Switch every PrimeAttention layer to ``policy`` (`POLICY_NAMES`, or "static").
 
@@ -157,14 +147,14 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
     a later `apply_thresholds`, unless ``tau_low``/``tau_high`` override them; ``probe`` at each layer's budget
     (`apply_probe_budget`) unless ``budget`` overrides it; the soft temperature, the probe's rows and modes default
     to the layer's config; ``fixed`` takes ``fractions=(mean, surrogate, exact[, strided])``; ``static`` runs each
-    layer's static plan (`primeify.static`). All layers are validated before any is switched.
+    layer's static plan (`primeify.model.static`). All layers are validated before any is switched.
     """
     layers = prime_layers(model, required=True)
     if policy == "static":
         missing = [path for path, layer in layers.items() if layer.static_plan is None]
         if missing or kwargs:
             raise InputError(f"policy 'static' takes no options and runs each layer's own plan; layers without one: "
-                             f"{missing[:3]} (derive one with `primeify calibrate --static` or primeify.static.apply_plan)")
+                             f"{missing[:3]} (derive one with `primeify calibrate --static` or primeify.model.static.apply_plan)")
         policies: dict[str, Policy] = {path: cast(StaticPolicy, layer.static_plan) for path, layer in layers.items()}
     else:
         policies = {path: make_policy(policy, layer.config, **kwargs) for path, layer in layers.items()}
@@ -176,14 +166,13 @@ def set_policy(model: nn.Module, policy: str, **kwargs: Any) -> nn.Module:
 def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Module:
     """Give every layer the routing thresholds (``tau_low``, ``tau_high``): what its ``routed`` and ``soft``
     policies without thresholds of their own route at from the next forward on, the current policy included
-    (an artifact on disk: `primeify.export.write_thresholds`).
+    (an artifact on disk: `primeify.model.export.write_thresholds`).
 
     Args:
         model: a wrapped model.
         tau_low: saliency at or below which a head is mean-pooled, in the layers' saliency units.
         tau_high: saliency at or above which a head runs exact attention.
     """
-    from .config import check_thresholds
 
     layers = prime_layers(model, required=True).values()
     for layer in layers:  # every layer checked before any changes
@@ -195,7 +184,7 @@ def apply_thresholds(model: nn.Module, tau_low: float, tau_high: float) -> nn.Mo
 
 def apply_probe_budget(model: nn.Module, budget: float) -> nn.Module:
     """Give every layer the probe budget ``budget``: what its ``probe`` policy (``routed`` under the probe criterion)
-    without a budget of its own routes at from the next forward on (`primeify.calibrate.calibrate_probe_budget`).
+    without a budget of its own routes at from the next forward on (`primeify.evaluate.calibrate.calibrate_probe_budget`).
 
     Raises:
         ValueError: ``budget`` is not a number >= 0; no layer has changed (the first one refuses it).
@@ -268,22 +257,3 @@ def min_tokens_set_to(layers: Iterable[PrimeAttention], value: int | str) -> Ite
     finally:
         for layer, old in zip(layers, saved):
             layer.set_min_tokens(old)
-
-
-MERGE_STATE = "primeify_merge_state"  # what `primeify.merging.merge_tokens` leaves on a model it merged
-
-
-def check_not_merged(model: nn.Module, action: str) -> None:
-    """Raise `MergingError` if ``model`` holds token-merging layers, which ``action`` (say "wrapped") must not see:
-    they move the layers they wrap one level down (``<target>.base``)."""
-    if hasattr(model, MERGE_STATE):
-        raise MergingError(f"{type(model).__name__} holds token-merging layers and cannot be {action} as it is: call "
-                           "primeify.unmerge_tokens(model) first (and merge_tokens again after: merging goes around "
-                           "the wrapped layers and has no weights)")
-
-
-def replace_module(model: nn.Module, path: str, module: nn.Module) -> None:
-    """Put ``module`` at ``path`` in ``model`` (the one way surgery, merging and the benchmarks swap layers)."""
-    parent_path, _, name = path.rpartition(".")
-    parent = model.get_submodule(parent_path) if parent_path else model
-    setattr(parent, name, module)

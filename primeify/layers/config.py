@@ -9,7 +9,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["PrimeConfig", "check_thresholds", "SALIENCY_UNITS", "CRITERIA", "PROBE_MODES", "CHOICES", "BOUNDS"]
 
@@ -68,10 +68,10 @@ class PrimeConfig:
         surrogate: ``"mlp"`` (the method) or ``"linear"``: parameter-free linear attention with the
             head's own q and k, ``phi(q) (phi(k)^T V) / (phi(q) . sum phi(k))``, ``phi = elu + 1`` (ablation).
         tuned_projections: give the routed path its own float32 copy of each layer's q/k/v and output
-            projections (`primeify.tuned.TunedProjections`), which distillation's stage 2 tunes
+            projections (`primeify.layers.tuned.TunedProjections`), which distillation's stage 2 tunes
             (``distill.stage2.train_exact_projections``); ``base`` and the exact policy keep the original ones.
         key_stride: the strided mode's stride: every query attends to each frame's special tokens and every
-            ``key_stride``-th patch token (`primeify.strided`).
+            ``key_stride``-th patch token (`primeify.layers.strided`).
         criterion: what the ``routed`` policy decides a head's mode by. ``"saliency"``: the paper's router and
             thresholds (`RoutedPolicy`). ``"probe"``: the measured criterion (`ProbePolicy`): each head to the
             cheapest of ``probe_modes`` whose error, estimated from ``probe_rows`` exact attention rows, is at most
@@ -85,7 +85,7 @@ class PrimeConfig:
         check_finite: raise `NonFiniteInputError` when a routed layer sees NaN or Inf.
         min_tokens: below this many tokens a routed layer runs exact attention, which is cheaper
             there than the router's overhead; ``"auto"``: the crossover measured on the device and dtype the
-            model runs on, once, and kept beside the artifact (`primeify.gate`).
+            model runs on, once, and kept beside the artifact (`primeify.layers.gate`).
         seed: seed of the router and surrogate initialisation (paper: 67).
     """
 

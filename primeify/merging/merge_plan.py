@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .errors import MergingError
+from ..errors import MergingError
 
 __all__ = ["MergePlan", "MergeStats", "SharedPlans", "shared_plans", "DST_STRIDE", "check_ratio", "partition", "bipartite_match",
            "plan_merge", "merge", "unmerge", "merge_positions"]

@@ -31,14 +31,18 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 from torch.utils.hooks import RemovableHandle
 
-from .attention import PrimeAttention
-from .errors import BackboneMismatchError, MergingError
+from ..adapters import Adapter, SurgeryAdapter, detect_adapter, find_targets, get_adapter
+from ..errors import BackboneMismatchError, MergingError
+from ..layers.attention import PrimeAttention
+from ..layers.passthrough import PassThrough
+from ..layers.spec import AttentionSpec, BoundCall
+from ..model.state import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
 from .merge_plan import (
     DST_STRIDE,
     MergePlan,
@@ -53,12 +57,6 @@ from .merge_plan import (
     shared_plans,
     unmerge,
 )
-from .passthrough import PassThrough
-from .spec import AttentionSpec, BoundCall
-from .surgery import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
-
-if TYPE_CHECKING:  # the adapters import primeify's modules: imported at call time
-    from primeify.adapters import Adapter, SurgeryAdapter
 
 __all__ = ["MergedAttention", "MergePlan", "MergeStats", "SharedPlans", "MATCH_METRICS", "DST_STRIDE", "check_ratio", "partition",
            "bipartite_match", "plan_merge", "merge", "unmerge", "merge_tokens", "unmerge_tokens", "merged_layers",
@@ -297,8 +295,6 @@ def merge_tokens(
         BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError: as `primeify.wrap`.
         All before anything in ``model`` has changed.
     """
-    from primeify.adapters import Adapter, detect_adapter, find_targets, get_adapter
-
     ratio = check_ratio(ratio)
     if match not in MATCH_METRICS:
         raise MergingError(f"match must be one of {', '.join(MATCH_METRICS)}; got {match!r}")

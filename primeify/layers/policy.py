@@ -9,7 +9,7 @@
   benchmarks and calibration while routers are untrained.
 - ``probe``: the measured criterion: each head to the cheapest mode whose error, estimated from a few exact
   attention rows, is under a budget (`ProbePolicy`); ``observe=True`` records the estimates beside exact attention.
-- ``static``: one mode per head, the same for every input (`primeify.static` derives plans): no
+- ``static``: one mode per head, the same for every input (`primeify.model.static` derives plans): no
   routing decision at inference, the router run only for the surrogate heads.
 
 ``routed`` is the layer's own criterion (`PrimeConfig.criterion`): the router's saliency at thresholds
@@ -20,6 +20,12 @@ the layer they run in, which it passes to ``assign``/``weights`` at every forwar
 
 A `LayerPolicy` computes the layer itself from its q, k, v: distillation's stage 1
 (`primeify.distill.stage1.Stage1Policy`) is one, set by the trainer as a policy object.
+
+Every policy routes a layer's forward itself (`PrimeAttention.forward` only dispatches): ``gated`` says whether the
+layer's ``min_tokens`` gate applies (below it the original attention runs instead), and ``route(layer, x, call)``
+returns the merged output of the heads (B, N, H, d), or None for "run the original module", the modes (B, H) and
+the saliencies (B, H) to record (None where no router decided). The policies call back into the layer's helpers
+(its router, its modes, its checks); this module never imports the layer's.
 """
 
 from __future__ import annotations
@@ -31,14 +37,18 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any, ClassVar, Union
+from typing import TYPE_CHECKING, Any, ClassVar, Optional, Union
 
 import torch
 from torch import Tensor
 
+from ..errors import InputError
+from ..seeds import derive_seed
 from .config import PrimeConfig, check_thresholds
-from .errors import InputError
-from .seeds import derive_seed
+
+if TYPE_CHECKING:
+    from .attention import PrimeAttention
+    from .spec import BoundCall
 
 __all__ = [
     "MEAN",
@@ -60,6 +70,7 @@ __all__ = [
     "StaticPolicy",
     "Mode",
     "Policy",
+    "Routing",
     "POLICY_NAMES",
     "Thresholds",
     "make_policy",
@@ -82,6 +93,22 @@ MODE_NAMES = tuple(mode.name.lower() for mode in Mode)  # ("mean", "surrogate", 
 THREE_MODES = ("mean", "surrogate", "exact")  # the paper's: what routed and soft policies choose among
 COST_RANK = {MEAN: 0, SURROGATE: 1, STRIDED: 2, EXACT: 3}  # cheapest first
 
+# What a policy's `route` returns: the merged output (B, N, H, d) of the heads, or None for "run the original
+# module"; the modes (B, H) int64; the saliencies (B, H) in the layer's units, or None where no router decided.
+Routing = tuple[Optional[Tensor], Tensor, Optional[Tensor]]
+
+
+def _all_exact(layer: PrimeAttention, x: Tensor) -> Tensor:
+    """Modes (B, H): every head of every sample exact."""
+    return torch.full((x.shape[0], layer.num_heads), EXACT, dtype=torch.long, device=x.device)
+
+
+def _by_saliency(layer: PrimeAttention, q: Tensor, k: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """The router's routing vectors (B, H, N) and saliencies (B, H) in the layer's units, checked finite."""
+    r, s = layer.router(q, k)  # (B, H, N), (B, H)
+    layer._check_finite(x, s)
+    return r, layer._saliency(s, x.shape[1])
+
 
 @dataclass(frozen=True)
 class ExactPolicy:
@@ -90,6 +117,22 @@ class ExactPolicy:
 
     observe: bool = False
     name: ClassVar[str] = "exact"
+
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: no, the original attention runs anyway."""
+        return False
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """The original module itself (exact means exact); with ``observe`` the routers' saliencies beside it."""
+        s = None
+        if self.observe:
+            q, k, _ = layer.spec.qkv(layer.routed_base, x, call)  # (B, H, N, d)
+            s = layer._saliency(layer.router(q, k)[1], x.shape[1])  # (B, H)
+        return None, _all_exact(layer, x), s
+
+
+ORIGINAL = ExactPolicy()  # what a gated policy's layer runs below its min_tokens: the original attention
 
 
 BINARY = ("mean", "exact")  # the paper's binary-routing ablation: no surrogate
@@ -168,6 +211,18 @@ class RoutedPolicy(_ThresholdPolicy):
         modes[saliency <= tau_low] = MEAN
         return modes
 
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: yes."""
+        return True
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """Each head to the mode its saliency falls in at the thresholds (the policy's own, else the layer's)."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        r, s = _by_saliency(layer, q, k, x)
+        modes = self.assign(s, layer.thresholds)
+        return layer._routed(q, k, v, r, modes), modes, s
+
 
 @dataclass(frozen=True)
 class SoftPolicy(_ThresholdPolicy):
@@ -218,6 +273,18 @@ class SoftPolicy(_ThresholdPolicy):
     def assign(self, saliency: Tensor, thresholds: Thresholds | None = None) -> Tensor:
         """The dominant mode of each head, for routing reports (arguments as `weights`)."""
         return self.weights(saliency, thresholds).argmax(dim=-1)
+
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: no, training mixes the modes at every length."""
+        return False
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """Every mode for every head, mixed by `weights`; the dominant mode of each head recorded."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        r, s = _by_saliency(layer, q, k, x)
+        y = layer._soft(q, k, v, r, self.weights(s, layer.thresholds))
+        return y, self.assign(s, layer.thresholds), s
 
 
 def split_counts(num_heads: int, fractions: tuple[float, ...]) -> tuple[int, ...]:
@@ -286,6 +353,18 @@ class FixedPolicy:
             below += count
         return modes
 
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: yes."""
+        return True
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """Each sample's heads split in the policy's fractions by their saliency (or a random ranking)."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        r, s = _by_saliency(layer, q, k, x)
+        modes = self.assign(s, layer=layer.path)
+        return layer._routed(q, k, v, r, modes), modes, s
+
 
 PROBED = ("mean", "surrogate", "strided")  # the cheap modes a probe estimates, cheapest first: errors (B, H, 3)
 
@@ -293,13 +372,13 @@ PROBED = ("mean", "surrogate", "strided")  # the cheap modes a probe estimates, 
 @dataclass(frozen=True)
 class ProbePolicy:
     """The measured criterion: each (sample, head) to the cheapest of the ``cheap`` modes whose error, estimated at
-    ``rows`` exact probe rows (`primeify.probe`), is at most the budget, else exact attention.
+    ``rows`` exact probe rows (`primeify.layers.probe`), is at most the budget, else exact attention.
 
     The estimate is the rows' squared error through the head's slice of the output projection over their own
     projected energy, so a budget of 0.05 lets a mode change what the head adds to the layer by about 5 % (in
     energy) on the rows probed. ``observe=True``: every head exact, each layer's estimates recorded
     (``last_probe_errors``, (B, H, 3) in `PROBED` order) on the teacher's own hidden states, for calibrating a
-    budget (`primeify.calibrate.calibrate_probe_budget`).
+    budget (`primeify.evaluate.calibrate.calibrate_probe_budget`).
 
     Args:
         budget: an override of the layer's ``probe_budget``; None: the layer's (`PrimeAttention.set_probe_budget`).
@@ -343,6 +422,26 @@ class ProbePolicy:
             modes[errors[..., PROBED.index(mode)] <= budget] = int(Mode[mode.upper()])
         return modes
 
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: yes, unless the policy only observes."""
+        return not self.observe
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """Each head to the cheapest mode whose estimated error is within the budget (the policy's own, else the
+        layer's); with ``observe`` the original module, the estimates recorded (``layer.last_probe_errors``)."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        # The router runs only where a surrogate may need its routing vector as context.
+        r, s = layer.router(q, k) if "surrogate" in self.cheap else (None, None)  # (B, H, N), (B, H)
+        errors = layer.probe_errors(q, k, v, r, self.rows, self.cheap)  # (B, H, 3)
+        layer._check_finite(x, errors[..., PROBED.index(self.cheap[0])])
+        layer.last_probe_errors = errors
+        s = None if s is None else layer._saliency(s, x.shape[1])
+        if self.observe:  # the original output, the estimates recorded
+            return None, _all_exact(layer, x), s
+        modes = self.assign(errors, layer.probe_budget)
+        return layer._routed(q, k, v, r, modes), modes, s
+
 
 @dataclass(frozen=True)
 class StaticPolicy:
@@ -366,6 +465,21 @@ class StaticPolicy:
         """Modes (B, H) for a batch of ``batch`` samples: the plan, for every sample."""
         return torch.tensor(self.modes, dtype=torch.long, device=device).expand(batch, -1)
 
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: yes."""
+        return True
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """The frozen plan: no routing decision, no saliency."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        y = layer._static(q, k, v, self)
+        if not torch.compiler.is_compiling():  # a data-dependent check: outside compiled graphs only
+            # Every mode mixes all tokens (a mean, a softmax over the keys, the router's pooling), so a NaN or Inf
+            # anywhere reaches the first token's output of every head: (B, H) values, not the whole output.
+            layer._check_finite(x, y[:, 0].sum(dim=-1, dtype=torch.float32))
+        return y, self.assign(x.shape[0], x.device), None
+
 
 class LayerPolicy:
     """A policy that computes the layer from its q, k, v itself (stage 1 of distillation is one).
@@ -379,6 +493,18 @@ class LayerPolicy:
 
     def forward_layer(self, layer: Any, q: Tensor, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
+
+    @property
+    def gated(self) -> bool:
+        """Whether the layer's ``min_tokens`` gate applies: no, the policy computes the layer at every length."""
+        return False
+
+    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
+        """`forward_layer`'s output, every head recorded exact beside the routers' saliencies."""
+        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
+        out, s = self.forward_layer(layer, q, k, v)  # (B, H, N, d), (B, H)
+        layer._check_finite(x, s)
+        return out.transpose(1, 2), _all_exact(layer, x), layer._saliency(s, x.shape[1])  # (B, N, H, d)
 
 
 Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy, StaticPolicy, LayerPolicy]

@@ -7,9 +7,10 @@ from typing import Any
 
 from torch import nn
 
-from .config import PrimeConfig
-from .router import HeadRouter
-from .surrogate import SurrogateAttention
+from ..adapters import Adapter, find_targets
+from ..layers.config import PrimeConfig
+from ..layers.router import HeadRouter
+from ..layers.surrogate import SurrogateAttention
 
 __all__ = ["inspect", "format_inspection"]
 
@@ -29,8 +30,6 @@ def inspect(model: nn.Module, backbone: str | None = None, *,
     Raises:
         BackboneMismatchError, TargetNotFoundError, UnsupportedModuleError, ValueError: as `primeify.wrap` would.
     """
-    from primeify.adapters import Adapter, find_targets
-
     config = PrimeConfig.from_any(config)
     adapter, paths = find_targets(model, backbone, config.targets)
     layers: list[dict[str, Any]] = []
