@@ -8,8 +8,9 @@ Rows per view count, on the same samples:
 - the other criterion at the same cost (`equal_cost_rival`, calibrated on other scenes than the table's):
   ``saliency`` (the paper's router at thresholds) beside a probe artifact, ``measured`` (the probe,
   `primeify.layers.policy.ProbePolicy`) beside a saliency one;
-- ``random``: the same mode mix as Prime's, heads assigned at random (``fixed``, ``order="random"``), drawn
-  afresh for every layer and sample;
+- ``random``: heads assigned at random (``fixed``, ``order="random"``), drawn afresh for every layer and sample,
+  at Prime's cost: Prime's mode mix with the cost of its decision spent on more exact heads
+  (`equal_cost_fractions`);
 - ``router+mean`` beside a saliency artifact: Prime's routers and thresholds, but every surrogate head
   mean-pooled instead (binary routing): the same exact heads, no surrogate;
 - ``static`` where every layer has a static plan (`primeify.model.static`): the plan instead of the criterion;
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..layers.attention import PrimeAttention
 
-__all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "format_fidelity_table", "geometry_against", "first_sample"]
+__all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "equal_cost_fractions", "format_fidelity_table", "geometry_against", "first_sample"]
 
 ROWS = ("teacher", "prime", "saliency", "measured", "random", "router+mean", "static", "merge", "prime+merge")  # where present
 RIVALS = {"probe": ("saliency", "saliency"), "saliency": ("measured", "probe")}  # criterion: (its rival's row, policy)
@@ -74,7 +75,9 @@ def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, me
         runs[rival["row"]] = run_under(adapter.forward, model, images, rival["policy"], **rival["options"])
     heads = heads_per_mode(runs["prime"].modes)
     total = sum(heads.values())
-    fractions = tuple(heads[m] / total for m in MODE_NAMES)  # Mode order: mean, surrogate, exact, strided
+    mix = {m: heads[m] / total for m in MODE_NAMES}
+    tokens = images.shape[1] * adapter.tokens_per_frame(*images.shape[-2:])
+    fractions = equal_cost_fractions(next(iter(prime_layers(model).values())), mix, tokens)
     runs["random"] = run_under(adapter.forward, model, images, "fixed", fractions=fractions, order="random",
                                 seed=sample)
     if _criterion(model) == "saliency":
@@ -89,6 +92,19 @@ def _passes(adapter: Adapter, model: nn.Module, images: Tensor, static: bool, me
         finally:
             unmerge_tokens(model)
     return runs
+
+
+def equal_cost_fractions(layer: PrimeAttention, mix: dict[str, float], tokens: int) -> tuple[float, ...]:
+    """Random heads' fractions (`Mode` order) at Prime's cost: Prime's ``mix``, with the cost of its decision (the
+    probe rows, the router) spent on more exact heads, taken from the other modes in proportion. A random draw
+    decides nothing, so at Prime's own mix it would cost less than Prime."""
+    prime = layer_cost(layer, mix, tokens, "routed")
+    at_mix = layer_cost(layer, mix, tokens, "none")  # the same heads, no decision
+    # The cost is linear in t, the share of the non-exact heads moved to exact attention (exact alone costs 1).
+    t = min(1.0, max(0.0, (prime - at_mix) / (1.0 - at_mix))) if at_mix < 1.0 else 0.0
+    moved = {m: share * (1.0 - t) for m, share in mix.items() if m != "exact"}
+    moved["exact"] = mix["exact"] + t * (1.0 - mix["exact"])
+    return tuple(moved[m] for m in MODE_NAMES)
 
 
 def _criterion(model: nn.Module) -> str:

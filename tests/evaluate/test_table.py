@@ -84,3 +84,17 @@ def test_merging_rows_at_ratio_zero_are_the_teacher_and_prime_and_the_static_row
     rows = table(None)["views"]["3"]
     assert "merge" not in rows and rows["static"]["mix"]["exact"] == 1.0
     assert rows["static"]["vs_teacher"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)  # every head exact: the teacher
+
+
+def test_random_heads_spend_prime_s_decision_cost_on_more_exact_heads():
+    from primeify.evaluate.table import equal_cost_fractions
+    from primeify.model.cost import layer_cost
+
+    adapter = get_adapter("pi3")
+    model = primeify.wrap(adapter.tiny_model(), config={"criterion": "probe"})
+    layer = next(iter(primeify.prime_layers(model).values()))
+    mix = {"mean": 0.3, "surrogate": 0.0, "exact": 0.2, "strided": 0.5}
+    fractions = dict(zip(("mean", "surrogate", "exact", "strided"), equal_cost_fractions(layer, mix, 560)))
+    assert sum(fractions.values()) == pytest.approx(1.0) and fractions["exact"] > mix["exact"]
+    assert fractions["mean"] / fractions["strided"] == pytest.approx(mix["mean"] / mix["strided"])  # in proportion
+    assert layer_cost(layer, fractions, 560, "none") == pytest.approx(layer_cost(layer, mix, 560, "routed"))
