@@ -151,7 +151,7 @@ def test_calibrate_static_writes_a_plan_that_eval_and_wrap_then_run(artifact, tm
     rival = {"probe": ["saliency"], "saliency": ["measured"]}[read_artifact(planned).config.criterion]
     by_router = ["router+mean"] if rival == ["measured"] else []  # the router's own ablation, beside its criterion
     assert table["rows"] == ["teacher", "prime", *rival, "random", *by_router, "static", "merge", "prime+merge"]
-    assert table["views"]["3"]["teacher"]["cost"] == 1.0 and table["rival"]["row"] == rival[0]
+    assert table["views"]["3"]["teacher"]["cost"] == 1.0 and table["views"]["3"]["rival"]["row"] == rival[0]
     assert table["merge"] == {"ratio": 0.5, "plan_every": 2} and table["views"]["3"]["merge"]["mix"]["exact"] == 1.0
     with pytest.raises(SystemExit) as exit_info:
         main(["eval", "--backbone", "pi3", "--artifact", str(planned), "--policy", "static", "--merge", "0.5"])

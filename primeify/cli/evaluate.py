@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from .common import (
@@ -42,16 +43,20 @@ def _eval_teacher(args: argparse.Namespace, adapter: Adapter) -> int:
     return 0
 
 
-def _rival(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) -> dict[str, Any]:
-    """The other criterion's row at Prime's cost, calibrated on scenes of another seed than the table's (so it is
-    scored on scenes it never saw), at the first view count."""
+def _rival(args: argparse.Namespace, adapter: Any, model: Any, teacher: dict) -> Callable[[int], dict[str, Any]]:
+    """The other criterion's routing at Prime's cost at each view count, calibrated on scenes of another seed than
+    the table's (so its row is scored on scenes it never saw)."""
     import copy
 
     from ..evaluate.table import equal_cost_rival
 
-    at = copy.copy(args)
-    at.seed, at.views = args.seed + 1, (args.views or [4])[0]
-    return equal_cost_rival(adapter, model, [s["images"][None].to(args.device) for s in samples_for_args(at, adapter, teacher)])
+    def at(views: int) -> dict[str, Any]:
+        other = copy.copy(args)
+        other.seed, other.views = args.seed + 1, views
+        batches = [s["images"][None].to(args.device) for s in samples_for_args(other, adapter, teacher)]
+        return equal_cost_rival(adapter, model, batches)
+
+    return at
 
 
 def run(args: argparse.Namespace) -> int:

@@ -5,7 +5,8 @@ Rows per view count, on the same samples:
 - ``teacher``: the wrapped model under the ``exact`` policy (the original function);
 - ``prime``: the ``routed`` policy, the artifact's own criterion (`PrimeConfig.criterion`) at its budget or
   thresholds;
-- the other criterion at the same cost (`equal_cost_rival`, calibrated on other scenes than the table's):
+- the other criterion at the same cost (`equal_cost_rival`, calibrated per view count on other scenes than the
+  table's):
   ``saliency`` (the paper's router at thresholds) beside a probe artifact, ``measured`` (the probe,
   `primeify.layers.policy.ProbePolicy`) beside a saliency one;
 - ``random``: heads assigned at random (``fixed``, ``order="random"``), drawn afresh for every layer and sample,
@@ -45,7 +46,8 @@ if TYPE_CHECKING:
     from ..adapters import Adapter
     from ..layers.attention import PrimeAttention
 
-__all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "equal_cost_fractions", "format_fidelity_table", "geometry_against", "first_sample"]
+__all__ = ["ROWS", "RIVALS", "fidelity_table", "equal_cost_rival", "equal_cost_fractions", "format_fidelity_table",
+           "geometry_against", "first_sample"]
 
 ROWS = ("teacher", "prime", "saliency", "measured", "random", "router+mean", "static", "merge", "prime+merge")  # where present
 RIVALS = {"probe": ("saliency", "saliency"), "saliency": ("measured", "probe")}  # criterion: (its rival's row, policy)
@@ -148,21 +150,22 @@ def equal_cost_rival(adapter: Adapter, model: nn.Module, batches: Sequence[Tenso
 @torch.no_grad()
 def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], samples_for: Callable[[int], list[dict]],
                    point_stride: int = 4, device: str = "cpu", merge: float | None = None,
-                   merge_every: int = 1, rival: dict[str, Any] | None = None) -> dict[str, Any]:
+                   merge_every: int = 1, rival: Callable[[int], dict[str, Any]] | None = None) -> dict[str, Any]:
     """The table for a wrapped model with trained routers; ``samples_for(S)`` gives the samples of S views
     (dicts with ``images``, and ground truth ``depth``, ``extrinsics``, ``world_points``, ``valid`` if known).
-    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan; ``rival`` the other
-    criterion's row (`equal_cost_rival`)."""
+    ``merge`` adds the token-merging rows at that ratio, ``merge_every`` layers sharing one plan; ``rival(S)`` the other
+    criterion's routing at S views (`equal_cost_rival`)."""
     layers = prime_layers(model)
     static = all(layer.static_plan is not None for layer in layers.values())
     present = {"static": static, "merge": merge is not None, "prime+merge": merge is not None,
                "router+mean": _criterion(model) == "saliency", "saliency": False, "measured": False}
     if rival is not None:
-        present[rival["row"]] = True
+        present[RIVALS[_criterion(model)][0]] = True
     names = [n for n in ROWS if present.get(n, True)]
     table: dict[str, Any] = {}
     for count in views:
         samples = samples_for(count)
+        routing = None if rival is None else rival(count)  # the rival at this length's cost
         rows: dict[str, dict[str, list]] = {name: {"gt": [], "teacher": [], "cosine": [], "per_layer": []}
                                             for name in names}
         mixes: dict[str, dict[str, int]] = {name: dict.fromkeys(MODE_NAMES, 0) for name in names}
@@ -172,7 +175,7 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
             images = sample["images"][None].to(device)
             H, W = images.shape[-2:]
             tokens = images.shape[1] * adapter.tokens_per_frame(H, W)
-            runs = _passes(adapter, model, images, static, merge, merge_every, index, rival)
+            runs = _passes(adapter, model, images, static, merge, merge_every, index, routing)
             geometry = {name: first_sample(adapter.geometry(run.outputs, H, W)) for name, run in runs.items()}
             teacher_geo, teacher_layers = geometry["teacher"], runs["teacher"].layers
             t_valid = torch.isfinite(teacher_geo["depth"]) & (teacher_geo["depth"] > 0)
@@ -197,8 +200,9 @@ def fidelity_table(adapter: Adapter, model: nn.Module, views: Sequence[int], sam
                                     "layer_cosines": _mean(rows[name]["per_layer"])}
                              for name in names}
         table[str(count)]["samples"] = len(samples)
+        if routing is not None:  # how the rival was calibrated, and to what
+            table[str(count)]["rival"] = {k: routing[k] for k in ("row", "options", "cost", "prime_cost")}
     return {"views": table, "point_stride": point_stride, "rows": names,
-            "rival": None if rival is None else {k: rival[k] for k in ("row", "options", "cost", "prime_cost")},
             **({"merge": {"ratio": merge, "plan_every": merge_every}} if merge is not None else {})}
 
 

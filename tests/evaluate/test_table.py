@@ -31,7 +31,7 @@ def test_rows_share_the_exact_heads_and_the_teacher_is_its_own_reference():
     assert rows["prime"]["cost"] > 0 and rows["teacher"]["cost"] == 1.0  # at 27 tokens routing costs more than exact
     rival = {"row": "measured", "policy": "probe", "options": {"budget": float("inf")}, "cost": 0.0, "prime_cost": 0.0}
     free = fidelity_table(adapter, model, [3], lambda views: [SyntheticScenes(1, views, 28, 28, seed=9)[0]],
-                          rival=rival)["views"]["3"]["measured"]
+                          rival=lambda views: rival)["views"]["3"]["measured"]
     assert free["mix"]["mean"] == 1.0 and free["cost"] > 0  # nothing exact: only the decision costs
 
 
@@ -54,7 +54,7 @@ def test_the_rival_criterion_is_calibrated_to_prime_s_cost():
         costs.append(point["cost"])
     assert rival["cost"] in costs and all(abs(rival["cost"] - rival["prime_cost"]) <= abs(c - rival["prime_cost"]) + 1e-12
                                           for c in costs)
-    rows = fidelity_table(adapter, model, [3], lambda views: samples, rival=rival)["views"]["3"]
+    rows = fidelity_table(adapter, model, [3], lambda views: samples, rival=lambda views: rival)["views"]["3"]
     assert rows["prime"]["cost"] == pytest.approx(rival["prime_cost"]) and rows["saliency"]["cost"] == pytest.approx(
         rival["cost"])
     assert "router+mean" not in rows  # the router's own ablation only beside its criterion
