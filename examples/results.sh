@@ -88,13 +88,16 @@ out teacher-pi3.txt primeify eval --backbone pi3
 out breakdown-vggt.txt primeify teacher show --backbone vggt --depth-breakdown --views 8
 out breakdown-pi3.txt primeify teacher show --backbone pi3 --depth-breakdown --views 8
 
-# docs/criteria.md: what making each head cheap costs, beside the criteria. The Spearman figures there were measured on
-# the demo artifact of the recipe before the probe became the default (router criterion, 8 % exact heads), which
-# these overrides of today's demo recipe rebuild; then the same on today's demo artifact.
-both convert-vggt-saliency.txt primeify convert --backbone vggt --out runs/demo-saliency --overwrite \
-  surgery.criterion=saliency export.exact_fraction=0.08
-out analyze-vggt-saliency.txt primeify analyze --backbone vggt --artifact runs/demo-saliency --samples 4
-out analyze-vggt.txt primeify analyze --backbone vggt --artifact runs/demo --samples 4
+# docs/criteria.md: what making each head cheap costs (mean pooling, then the strided mode), beside the criteria and
+# their Spearman correlations, on today's demo artifacts.
+out analyze-vggt-mean.txt primeify analyze --backbone vggt --artifact runs/demo --samples 4 --views 8 --seed 4321 \
+  --modes mean --rows 16
+out analyze-vggt-strided.txt primeify analyze --backbone vggt --artifact runs/demo --samples 4 --views 8 --seed 4321 \
+  --modes strided --rows 16
+out analyze-pi3-mean.txt primeify analyze --backbone pi3 --artifact runs/demo-pi3 --samples 4 --views 8 --seed 4321 \
+  --modes mean --rows 16
+out analyze-pi3-strided.txt primeify analyze --backbone pi3 --artifact runs/demo-pi3 --samples 4 --views 8 --seed 4321 \
+  --modes strided --rows 16
 
 # docs/criteria.md: a static plan that spends the exact heads where the measured damage is largest, on a copy of the
 # demo artifact (calibrate writes the plan into the artifact it is given).
@@ -103,9 +106,8 @@ out calibrate-static-vggt.txt primeify calibrate --backbone vggt --artifact runs
   --static-views 8 --samples 4
 out eval-static-vggt.json primeify eval --backbone vggt --artifact runs/demo-static --views 8,16 --samples 8 --json
 
-# docs/speed.md: the trained teacher's whole forward pass, today's demo artifact and the previous recipe's.
+# docs/speed.md: the trained teacher's whole forward pass under today's demo artifact.
 out bench-demo.txt primeify bench --backbone vggt --artifact runs/demo --frames 8,32,128 --no-flops
-out bench-demo-saliency.txt primeify bench --backbone vggt --artifact runs/demo-saliency --frames 8,32,128 --no-flops
 
 # docs/merging.md: token merging on the trained teacher, one merge plan per 3 layers.
 out merge-vggt.txt primeify eval --backbone vggt --artifact runs/demo --views 8 --merge 0.5 --merge-every 3 --samples 4
@@ -120,6 +122,11 @@ else
   out bench-layer.txt primeify bench layer --tokens 1024,2048,4096,8192,16384,32768,65536 --repeats 1
 fi
 out bench-layer-static.txt primeify bench layer --tokens 16384,32768 --qk-norm --static --repeats 3
+# docs/speed.md: the probe criterion's mix and the paper's at 8 and 32 frames of 518 x 518 (1374 tokens a frame).
+out bench-layer-probe.txt primeify bench layer --tokens 10992,43968 --qk-norm --rope --fractions 0.28,0,0.25,0.47 --probe \
+  --warmup 0 --repeats 1
+out bench-layer-paper.txt primeify bench layer --tokens 10992,43968 --qk-norm --rope --fractions 0.5,0.42,0.08 \
+  --warmup 0 --repeats 1
 
 # docs/speed.md: VGGT-1B's configuration with random weights (the mix forced: speed does not depend on the weights).
 out bench-full.txt primeify bench --backbone vggt --size full --fractions 0.5,0.42,0.08 --frames 2,4,8 \

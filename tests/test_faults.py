@@ -53,24 +53,24 @@ def run(tmp_path_factory) -> Iterator[Run]:
     with (logs / "serve.err").open("w") as serve_err:
         server = subprocess.Popen([sys.executable, str(DRIVER), "--serve"], stdin=subprocess.PIPE,
                                   stdout=subprocess.PIPE, stderr=serve_err, text=True, start_new_session=True)
-    assert server.stdin is not None and server.stdout is not None
-    jobs = 0
+    jobs, requests, answers = 0, server.stdin, server.stdout
+    assert requests is not None and answers is not None
 
     def forked(out: Path, fault: str = "none", *extra: str) -> subprocess.CompletedProcess:
         nonlocal jobs
         jobs += 1
         argv, stdout, stderr = convert_argv(out, *extra), logs / f"{jobs}.out", logs / f"{jobs}.err"
-        server.stdin.write(json.dumps({"fault": fault, "argv": argv, "stdout": str(stdout), "stderr": str(stderr)}) + "\n")
-        server.stdin.flush()
-        if not select.select([server.stdout], [], [], 300)[0]:
+        requests.write(json.dumps({"fault": fault, "argv": argv, "stdout": str(stdout), "stderr": str(stderr)}) + "\n")
+        requests.flush()
+        if not select.select([answers], [], [], 300)[0]:
             os.killpg(server.pid, signal.SIGKILL)  # the hung run too: it is in the server's session
             pytest.fail(f"{fault} ran for over 300 s")
-        status = server.stdout.readline()
+        status = answers.readline()
         assert status, f"the fault driver ended: {(logs / 'serve.err').read_text()[-3000:]}"
         return subprocess.CompletedProcess(argv, int(status), stdout.read_text(), stderr.read_text())
 
     yield forked
-    server.stdin.close()  # the server's end
+    requests.close()  # no more jobs: the server exits
     server.wait(timeout=60)
 
 

@@ -118,10 +118,7 @@ class ExactPolicy:
     observe: bool = False
     name: ClassVar[str] = "exact"
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: no, the original attention runs anyway."""
-        return False
+    gated: ClassVar[bool] = False  # the layer's ``min_tokens`` gate: no, the original attention runs anyway
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """The original module itself (exact means exact); with ``observe`` the routers' saliencies beside it."""
@@ -211,10 +208,7 @@ class RoutedPolicy(_ThresholdPolicy):
         modes[saliency <= tau_low] = MEAN
         return modes
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: yes."""
-        return True
+    gated: ClassVar[bool] = True  # the layer's ``min_tokens`` gate applies
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """Each head to the mode its saliency falls in at the thresholds (the policy's own, else the layer's)."""
@@ -274,10 +268,7 @@ class SoftPolicy(_ThresholdPolicy):
         """The dominant mode of each head, for routing reports (arguments as `weights`)."""
         return self.weights(saliency, thresholds).argmax(dim=-1)
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: no, training mixes the modes at every length."""
-        return False
+    gated: ClassVar[bool] = False  # the layer's ``min_tokens`` gate: no, training mixes the modes at every length
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """Every mode for every head, mixed by `weights`; the dominant mode of each head recorded."""
@@ -353,10 +344,7 @@ class FixedPolicy:
             below += count
         return modes
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: yes."""
-        return True
+    gated: ClassVar[bool] = True  # the layer's ``min_tokens`` gate applies
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """Each sample's heads split in the policy's fractions by their saliency (or a random ranking)."""
@@ -465,10 +453,7 @@ class StaticPolicy:
         """Modes (B, H) for a batch of ``batch`` samples: the plan, for every sample."""
         return torch.tensor(self.modes, dtype=torch.long, device=device).expand(batch, -1)
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: yes."""
-        return True
+    gated: ClassVar[bool] = True  # the layer's ``min_tokens`` gate applies
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """The frozen plan: no routing decision, no saliency."""
@@ -494,10 +479,7 @@ class LayerPolicy:
     def forward_layer(self, layer: Any, q: Tensor, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
 
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: no, the policy computes the layer at every length."""
-        return False
+    gated: ClassVar[bool] = False  # the layer's ``min_tokens`` gate: no, the policy computes the layer at every length
 
     def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
         """`forward_layer`'s output, every head recorded exact beside the routers' saliencies."""
