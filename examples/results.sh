@@ -127,6 +127,11 @@ out bench-layer-probe.txt primeify bench layer --tokens 10992,43968 --qk-norm --
   --warmup 0 --repeats 1
 out bench-layer-paper.txt primeify bench layer --tokens 10992,43968 --qk-norm --rope --fractions 0.5,0.42,0.08 \
   --warmup 0 --repeats 1
+# docs/speed.md: the whole of VGGT-1B's configuration at 8 frames, the probe's mix and the paper's.
+out bench-full-probe-mix.txt primeify bench --backbone vggt --size full --fractions 0.28,0,0.25,0.47 --frames 8 \
+  --warmup 1 --repeats 1 --min-tokens 0 --no-flops --no-memory
+out bench-full-paper-mix.txt primeify bench --backbone vggt --size full --fractions 0.5,0.42,0.08 --frames 8 \
+  --warmup 1 --repeats 1 --min-tokens 0 --no-flops --no-memory
 
 # docs/speed.md: VGGT-1B's configuration with random weights (the mix forced: speed does not depend on the weights).
 out bench-full.txt primeify bench --backbone vggt --size full --fractions 0.5,0.42,0.08 --frames 2,4,8 \

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from ..evaluate.compare import heads_per_mode
 from ..layers.attention import PrimeAttention
-from ..layers.policy import THREE_MODES, StaticPolicy
+from ..layers.policy import MODE_NAMES, StaticPolicy
 from ..merging.merge_plan import shared_plans
 from ..merging.merging import MergedAttention
 from ..model.surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module
@@ -53,7 +53,7 @@ class ModelBenchRow:
     prime_merge_s: float | None = None  # token merging before Prime's routing
     merge_ratio: float | None = None  # the effective share of eligible tokens merged
     static_s: float | None = None  # Prime with each layer frozen to the modes it routed to (with ``static``)
-    mix: tuple[float, float, float] | None = None  # shares of all heads Prime sent to mean / surrogate / exact
+    mix: tuple[float, ...] | None = None  # shares of all heads Prime sent to each mode (Mode order: m / s / e / strided)
     original_peak_bytes: int | None = None
     prime_peak_bytes: int | None = None
     original_flops: int | None = None
@@ -262,12 +262,12 @@ def calibrated_min_tokens(rows: list[ModelBenchRow]) -> int | None:
     return best
 
 
-def _mix(model: nn.Module) -> tuple[float, float, float]:
-    """Shares of all heads of all layers in each mode, in the last forward."""
+def _mix(model: nn.Module) -> tuple[float, ...]:
+    """Shares of all heads of all layers in each mode (`Mode` order: mean, surrogate, exact, strided), in the last
+    forward."""
     heads = heads_per_mode(mode_counts(model))
     total = max(1, sum(heads.values()))
-    mean, surrogate, exact = (heads[m] / total for m in THREE_MODES)
-    return mean, surrogate, exact
+    return tuple(heads[m] / total for m in MODE_NAMES)
 
 
 def _measure_extras(row: ModelBenchRow, run: Callable[[str], None], forward: Callable, model: nn.Module,
@@ -288,14 +288,14 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> 
 
 def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: bool | None = None,
                        static: bool | None = None) -> str:
-    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact %), the static plan's
+    """The table: speedup against the limit of the mix (floor), the mix (mean/surrogate/exact/strided %), the static plan's
     speedup, with merging the speedups of merging alone and of merging before Prime, attention's share.
     ``merging`` / ``static``: whether those columns are there (default: where a row has them)."""
     merging = any(r.merge_s is not None for r in rows) if merging is None else merging
     static = any(r.static_s is not None for r in rows) if static is None else static
     extra = (f" {'static':>7}" if static else "") + (f" {'merge':>7} {'both':>7}" if merging else "")
     title = (f"{'frames':>6} {'tokens':>7} {'original s':>11} {'prime s':>9} {'floor s':>9} {'speedup':>8} {'limit':>7} "
-             f"{'of limit':>8} {'mix m/s/e %':>12}{extra} {'attn share':>10} "
+             f"{'of limit':>8} {'mix m/s/e/st %':>14}{extra} {'attn share':>10} "
              f"{'orig MiB':>9} {'prime MiB':>9} {'orig GFLOP':>11} {'prime GFLOP':>11}  note")
     lines = [title, "-" * len(title)] if header else []
     for r in rows:
@@ -306,7 +306,7 @@ def format_model_bench(rows: list[ModelBenchRow], header: bool = True, merging: 
                    if merging else ""))
         lines.append(f"{r.frames:>6} {r.tokens:>7} {_fmt(r.original_s, '>11.4f')} {_fmt(r.prime_s, '>9.4f')} "
                      f"{_fmt(r.floor_s, '>9.4f')} {_fmt(r.speedup, '>7.2f', unit='x')} {_fmt(r.limit, '>6.2f', unit='x')} "
-                     f"{_fmt(r.of_limit, '>7.0%')} {mix:>12}{both} {_fmt(r.attention_share, '>9.1%')} "
+                     f"{_fmt(r.of_limit, '>7.0%')} {mix:>14}{both} {_fmt(r.attention_share, '>9.1%')} "
                      f"{_fmt(r.original_peak_bytes, '>9.1f', 2**20)} {_fmt(r.prime_peak_bytes, '>9.1f', 2**20)} "
                      f"{_fmt(r.original_flops, '>11.2f', 1e9)} {_fmt(r.prime_flops, '>11.2f', 1e9)}  {note}")
     return "\n".join(lines)

@@ -98,7 +98,8 @@ def prepare_bench(backbone: str, *, weights: str | None = None, artifact: str | 
     else:
         wrap(model, backbone)
         set_policy(model, "fixed", fractions=tuple(fractions or ()))
-        mode = (f"routing forced to fractions mean/surrogate/exact = {'/'.join(map(str, fractions or ()))} "
+        names = "mean/surrogate/exact" + ("/strided" if len(fractions or ()) == 4 else "")
+        mode = (f"routing forced to fractions {names} = {'/'.join(map(str, fractions or ()))} "
                 "(--fractions: untrained routers, so speed is meaningful, outputs are not)")
     if min_tokens is not None:
         for layer in prime_layers(model).values():

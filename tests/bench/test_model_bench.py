@@ -82,7 +82,7 @@ def test_the_floor_runs_the_exact_heads_prime_used_and_the_mix_is_reported(monke
     monkeypatch.setattr(FloorAttention, "forward", lambda self, *a, **k: calls.append(self.exact) or forward(self, *a, **k))
     (row,) = bench_model(adapter.forward, model, [2], height=28, width=28, tokens_per_frame=9, warmup=1, repeats=2,
                          measure_flops=False, measure_memory=False)
-    assert row.mix == (0.5, 0.25, 0.25)
+    assert row.mix == (0.5, 0.25, 0.25, 0.0)  # Mode order: mean, surrogate, exact, strided
     assert calls == [1] * 2 * 3  # one exact head, in both layers, in the warm-up and the two timed passes
     assert row.limit == pytest.approx(row.original_s / row.floor_s) and row.of_limit == pytest.approx(row.floor_s / row.prime_s)
     assert isinstance(model.aggregator.global_blocks[0].attn, primeify.PrimeAttention)  # Prime back in place
@@ -151,7 +151,7 @@ def test_bench_gives_a_table_per_dtype_with_memory_from_fresh_processes(capsys):
     assert [r["dtype"] for r in report["rows"]] == ["float32", "bfloat16"]
     assert all(r["original_peak_bytes"] > 0 and r["prime_peak_bytes"] > 0 for r in report["rows"])
     # the trained vggt-s has 6 heads: 3 mean, and one of the 0.25 shares rounds up (largest remainder, ties cheaper)
-    assert all(r["mix"] == pytest.approx([3 / 6, 2 / 6, 1 / 6]) and r["floor_s"] > 0 for r in report["rows"])
+    assert all(r["mix"] == pytest.approx([3 / 6, 2 / 6, 1 / 6, 0.0]) and r["floor_s"] > 0 for r in report["rows"])
 
 
 def test_merging_rows_time_merging_alone_and_before_prime_at_the_asked_ratio():
