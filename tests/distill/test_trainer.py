@@ -68,7 +68,10 @@ def test_two_gloo_processes_match_one_on_the_same_global_batch(one_process, tmp_
     two = run(tmp_path / "two", "--steps", "4", "--workers", workers,  # each process reads its share of the batch
               launcher=(torchrun, "--standalone", "--nproc_per_node", "2"))
     assert (tmp_path / "two" / "processes.txt").read_text() == "2"  # really one run on two processes
-    assert_same_weights(two, one_process, atol=1e-5)  # up to the float rounding of gloo's gradient all-reduce
+    # Up to the float rounding of gloo's gradient all-reduce, which AdamW's normalised step turns into up to ~0.1 % of
+    # a step (lr 1e-2) on weights whose gradient is near zero: 1.3e-5 measured with 2 threads a process. A wrong share
+    # of the batch moves every weight by whole steps.
+    assert_same_weights(two, one_process, atol=5e-5)
 
 
 def test_resume_latest_without_checkpoint_is_a_clear_error(tmp_path):
