@@ -6,7 +6,8 @@ from helpers import randomize_, ref_exact_head, ref_qkv, ref_router_head, ref_su
 from torch.testing import assert_close
 
 from primeify import AttentionSpec, NonFiniteInputError, PrimeAttention
-from primeify.layers.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy
+from primeify.layers.modes import EXACT, MEAN, SURROGATE
+from primeify.layers.policy import FixedPolicy, RoutedPolicy, SoftPolicy
 from primeify.layers.reference import ReferenceAttention, grid_positions
 
 

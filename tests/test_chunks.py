@@ -8,7 +8,8 @@ from torch.testing import assert_close
 import primeify.layers.chunks
 from primeify import AttentionSpec, PrimeAttention
 from primeify.layers.chunks import token_chunks
-from primeify.layers.policy import EXACT, FixedPolicy
+from primeify.layers.modes import EXACT
+from primeify.layers.policy import FixedPolicy
 from primeify.layers.reference import ReferenceAttention, grid_positions
 from primeify.layers.router import HeadRouter
 from primeify.layers.surrogate import SurrogateAttention

@@ -1,7 +1,8 @@
 import pytest
 import torch
 
-from primeify.layers.policy import EXACT, MEAN, SURROGATE, FixedPolicy, RoutedPolicy, SoftPolicy, make_policy, split_counts
+from primeify.layers.modes import EXACT, MEAN, SURROGATE, split_counts
+from primeify.layers.policy import FixedPolicy, RoutedPolicy, SoftPolicy, make_policy
 
 
 def test_routed_boundaries_follow_the_paper():

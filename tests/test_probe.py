@@ -74,7 +74,7 @@ def _wrapped():
 
 def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changing_the_output():
     import primeify
-    from primeify.layers.policy import EXACT, MEAN
+    from primeify.layers.modes import EXACT, MEAN
 
     model, x = _wrapped(), torch.randn(2, 2, 9, 32)
     layers = primeify.prime_layers(model).values()
@@ -95,7 +95,7 @@ def test_the_probe_policy_routes_by_estimated_error_and_observes_without_changin
 def test_a_calibrated_budget_sends_the_asked_share_of_heads_to_exact_attention():
     import primeify
     from primeify.evaluate.calibrate import calibrate_probe_budget
-    from primeify.layers.policy import EXACT
+    from primeify.layers.modes import EXACT
 
     model = _wrapped()
     batches = [torch.randn(1, 2, 9, 32, generator=torch.Generator().manual_seed(i)) for i in range(4)]
@@ -127,7 +127,9 @@ def _probe_wrapped(**config):
 
 def test_routed_is_the_layer_s_criterion_at_its_own_budget_and_saliency_names_the_paper_s_router():
     import primeify
-    from primeify.layers.policy import EXACT, MEAN, ProbePolicy, RoutedPolicy
+    from primeify.layers.modes import EXACT, MEAN
+    from primeify.layers.policy import RoutedPolicy
+    from primeify.layers.probe_policy import ProbePolicy
 
     model, x = _probe_wrapped(probe_rows=5, probe_modes="mean+surrogate"), torch.randn(1, 2, 9, 32)
     layers = list(primeify.prime_layers(model).values())

@@ -4,7 +4,7 @@ import pytest
 import torch
 from helpers import randomize_
 
-from primeify.layers.policy import EXACT, MEAN, STRIDED, SURROGATE
+from primeify.layers.modes import EXACT, MEAN, STRIDED, SURROGATE
 from primeify.model.static import StaticPolicy, derive_plan
 
 

@@ -8,7 +8,8 @@ from helpers import ref_qkv
 from torch.testing import assert_close
 
 from primeify import AttentionSpec, PrimeAttention
-from primeify.layers.policy import EXACT, MEAN, STRIDED, StaticPolicy
+from primeify.layers.modes import EXACT, MEAN, STRIDED
+from primeify.layers.policy import StaticPolicy
 from primeify.layers.reference import ReferenceAttention, grid_positions
 from primeify.layers.strided import strided_keys
 

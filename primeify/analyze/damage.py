@@ -19,7 +19,8 @@ from torch import Tensor, nn
 
 from ..evaluate.compare import output_errors, run_under
 from ..evaluate.table import first_sample, geometry_against
-from ..layers.policy import EXACT, MODE_NAMES, PROBED, ExactPolicy, StaticPolicy
+from ..layers.modes import EXACT, MODE_NAMES, PROBED
+from ..layers.policy import ExactPolicy, StaticPolicy
 from ..model.surgery import min_tokens_set_to, prime_layers, temporary_policy
 from .attention import head_statistics
 

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..layers.attention import PrimeAttention
-from ..layers.policy import EXACT
+from ..layers.modes import EXACT
 
 __all__ = ["FloorAttention", "exact_heads"]
 

@@ -24,7 +24,9 @@ import torch
 
 from ..evaluate.calibrate import budget_for
 from ..layers.attention import PrimeAttention
-from ..layers.policy import FixedPolicy, Mode, ProbePolicy, StaticPolicy, split_counts
+from ..layers.modes import Mode, split_counts
+from ..layers.policy import FixedPolicy, StaticPolicy
+from ..layers.probe_policy import ProbePolicy
 from ..layers.reference import ReferenceAttention, grid_positions
 from ..layers.spec import AttentionSpec
 from .floor import FloorAttention

@@ -25,7 +25,8 @@ from torch import Tensor, nn
 
 from ..evaluate.compare import heads_per_mode
 from ..layers.attention import PrimeAttention
-from ..layers.policy import MODE_NAMES, StaticPolicy
+from ..layers.modes import MODE_NAMES
+from ..layers.policy import StaticPolicy
 from ..merging.merge_plan import shared_plans
 from ..merging.merging import MergedAttention
 from ..model.surgery import min_tokens_set_to, mode_counts, prime_layers, replace_module

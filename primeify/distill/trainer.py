@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..errors import InputError, InputNotFoundError
 from ..layers.attention import PrimeAttention
-from ..layers.policy import BINARY, PAPER_STAGE2, THREE_MODES
+from ..layers.modes import BINARY, PAPER_STAGE2, THREE_MODES
 from ..model.surgery import prime_layers, set_policy
 from ..seeds import derive_seed
 from .checkpoint import (

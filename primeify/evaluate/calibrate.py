@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import InputError
-from ..layers.policy import ProbePolicy
+from ..layers.probe_policy import ProbePolicy
 from ..model.surgery import apply_probe_budget, apply_thresholds, min_tokens_set_to, prime_layers, temporary_policy
 from .compare import add_counts, heads_per_mode, run_under
 from .metrics import depth_metrics, pose_metrics

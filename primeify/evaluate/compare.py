@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..layers.policy import MODE_NAMES
+from ..layers.modes import MODE_NAMES
 from ..merging.merging import merged_layers
 from ..model.surgery import mode_counts, prime_layers, temporary_policy
 

@@ -8,7 +8,7 @@ Rows per view count, on the same samples:
 - the other criterion at the same cost (`equal_cost_rival`, calibrated per view count on other scenes than the
   table's):
   ``saliency`` (the paper's router at thresholds) beside a probe artifact, ``measured`` (the probe,
-  `primeify.layers.policy.ProbePolicy`) beside a saliency one;
+  `primeify.layers.probe_policy.ProbePolicy`) beside a saliency one;
 - ``random``: heads assigned at random (``fixed``, ``order="random"``), drawn afresh for every layer and sample,
   at Prime's cost: Prime's mode mix with the cost of its decision spent on more exact heads
   (`equal_cost_fractions`);
@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from ..layers.policy import BINARY, MODE_NAMES
+from ..layers.modes import BINARY, MODE_NAMES
 from ..merging.merging import merge_tokens, unmerge_tokens
 from ..model.cost import layer_cost
 from ..model.surgery import prime_layers

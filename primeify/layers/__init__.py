@@ -7,34 +7,36 @@ from .chunks import scratch, token_chunks
 from .config import BOUNDS, CHOICES, CRITERIA, PROBE_MODES, SALIENCY_UNITS, PrimeConfig, check_thresholds
 from .dropout import seeded_dropout
 from .gate import AUTO, CACHE_NAME, LADDER, AutoGate, device_key
-from .passthrough import PassThrough
-from .policy import (
+from .modes import (
     BINARY,
     COST_RANK,
     EXACT,
     MEAN,
     MODE_NAMES,
     PAPER_STAGE2,
-    POLICY_NAMES,
     PROBED,
     STRIDED,
     SURROGATE,
     THREE_MODES,
+    Mode,
+    Routing,
+    split_counts,
+)
+from .passthrough import PassThrough
+from .policy import (
+    POLICY_NAMES,
     ExactPolicy,
     FixedPolicy,
     LayerPolicy,
-    Mode,
     Policy,
-    ProbePolicy,
     RoutedPolicy,
-    Routing,
     SoftPolicy,
     StaticPolicy,
     Thresholds,
     make_policy,
-    split_counts,
 )
 from .probe import exact_rows, probe_indices, projected_error
+from .probe_policy import ProbePolicy
 from .reference import ReferenceAttention, Rope2D, grid_positions
 from .router import HeadRouter
 from .spec import AttentionSpec, BoundCall

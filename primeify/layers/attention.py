@@ -25,8 +25,9 @@ from ..errors import InputError, NonFiniteInputError
 from ..seeds import derive_seed
 from .config import PrimeConfig, check_thresholds
 from .gate import AUTO, LADDER, AutoGate
+from .modes import EXACT, MEAN, PROBED, STRIDED, SURROGATE
 from .passthrough import PassThrough
-from .policy import EXACT, MEAN, ORIGINAL, PROBED, STRIDED, SURROGATE, ExactPolicy, Policy, StaticPolicy, Thresholds
+from .policy import ORIGINAL, ExactPolicy, Policy, StaticPolicy, Thresholds
 from .probe import exact_rows, projected_error
 from .router import HeadRouter
 from .spec import AttentionSpec, BoundCall

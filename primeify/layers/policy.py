@@ -36,8 +36,7 @@ import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from enum import IntEnum
-from typing import TYPE_CHECKING, Any, ClassVar, Optional, Union
+from typing import TYPE_CHECKING, Any, ClassVar, Union
 
 import torch
 from torch import Tensor
@@ -45,63 +44,27 @@ from torch import Tensor
 from ..errors import InputError
 from ..seeds import derive_seed
 from .config import PrimeConfig, check_thresholds
+from .modes import (
+    BINARY,
+    COST_RANK,
+    EXACT,
+    MEAN,
+    PAPER_STAGE2,
+    SURROGATE,
+    THREE_MODES,
+    Mode,
+    Routing,
+    all_exact,
+    split_counts,
+)
+from .probe_policy import ProbePolicy
 
 if TYPE_CHECKING:
     from .attention import PrimeAttention
     from .spec import BoundCall
 
-__all__ = [
-    "MEAN",
-    "SURROGATE",
-    "EXACT",
-    "MODE_NAMES",
-    "THREE_MODES",
-    "PROBED",
-    "COST_RANK",
-    "STRIDED",
-    "BINARY",
-    "PAPER_STAGE2",
-    "ExactPolicy",
-    "RoutedPolicy",
-    "SoftPolicy",
-    "FixedPolicy",
-    "ProbePolicy",
-    "LayerPolicy",
-    "StaticPolicy",
-    "Mode",
-    "Policy",
-    "Routing",
-    "POLICY_NAMES",
-    "Thresholds",
-    "make_policy",
-    "split_counts",
-]
-
-class Mode(IntEnum):
-    """A head's compute mode: the value of ``last_modes`` and of static plans, and for the paper's three modes an
-    index into (B, H, 3) soft-routing weights. ``STRIDED`` (exact softmax of every query over a strided subset of
-    the keys, `PrimeAttention`) came later, hence after ``EXACT``: values are not a cost order (`COST_RANK` is)."""
-
-    MEAN = 0
-    SURROGATE = 1
-    EXACT = 2
-    STRIDED = 3
-
-
-MEAN, SURROGATE, EXACT, STRIDED = Mode.MEAN, Mode.SURROGATE, Mode.EXACT, Mode.STRIDED
-MODE_NAMES = tuple(mode.name.lower() for mode in Mode)  # ("mean", "surrogate", "exact", "strided")
-THREE_MODES = ("mean", "surrogate", "exact")  # the paper's: what routed and soft policies choose among
-COST_RANK = {MEAN: 0, SURROGATE: 1, STRIDED: 2, EXACT: 3}  # cheapest first
-
-# What a policy's `route` returns: the merged output (B, N, H, d) of the heads, or None for "run the original
-# module"; the modes (B, H) int64; the saliencies (B, H) in the layer's units, or None where no router decided.
-Routing = tuple[Optional[Tensor], Tensor, Optional[Tensor]]
-
-
-def _all_exact(layer: PrimeAttention, x: Tensor) -> Tensor:
-    """Modes (B, H): every head of every sample exact."""
-    return torch.full((x.shape[0], layer.num_heads), EXACT, dtype=torch.long, device=x.device)
-
+__all__ = ["ExactPolicy", "RoutedPolicy", "SoftPolicy", "FixedPolicy", "LayerPolicy", "StaticPolicy", "Policy",
+           "POLICY_NAMES", "Thresholds", "make_policy"]
 
 def _by_saliency(layer: PrimeAttention, q: Tensor, k: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     """The router's routing vectors (B, H, N) and saliencies (B, H) in the layer's units, checked finite."""
@@ -126,14 +89,10 @@ class ExactPolicy:
         if self.observe:
             q, k, _ = layer.spec.qkv(layer.routed_base, x, call)  # (B, H, N, d)
             s = layer._saliency(layer.router(q, k)[1], x.shape[1])  # (B, H)
-        return None, _all_exact(layer, x), s
+        return None, all_exact(layer, x), s
 
 
 ORIGINAL = ExactPolicy()  # what a gated policy's layer runs below its min_tokens: the original attention
-
-
-BINARY = ("mean", "exact")  # the paper's binary-routing ablation: no surrogate
-PAPER_STAGE2 = ("surrogate", "exact")  # the paper's stage-2 mixture: mean pooling comes in at export
 
 
 def _check_modes(modes: tuple[str, ...], allowed: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
@@ -278,17 +237,6 @@ class SoftPolicy(_ThresholdPolicy):
         return y, self.assign(s, layer.thresholds), s
 
 
-def split_counts(num_heads: int, fractions: tuple[float, ...]) -> tuple[int, ...]:
-    """Head counts per mode closest to ``fractions`` (in `Mode` order: mean, surrogate, exact[, strided]) by
-    largest-remainder rounding; ties go to the cheaper mode."""
-    raw = [f * num_heads for f in fractions]
-    counts = [math.floor(x + 1e-9) for x in raw]
-    remainders = sorted(range(len(raw)), key=lambda i: (-(raw[i] - counts[i]), COST_RANK[Mode(i)]))
-    for i in remainders[: num_heads - sum(counts)]:
-        counts[i] += 1
-    return tuple(counts)
-
-
 @dataclass(frozen=True)
 class FixedPolicy:
     """Each sample's heads split in ``fractions`` (mean, surrogate, exact), or (mean, surrogate, exact, strided) in
@@ -354,83 +302,6 @@ class FixedPolicy:
         return layer._routed(q, k, v, r, modes), modes, s
 
 
-PROBED = ("mean", "surrogate", "strided")  # the cheap modes a probe estimates, cheapest first: errors (B, H, 3)
-
-
-@dataclass(frozen=True)
-class ProbePolicy:
-    """The measured criterion: each (sample, head) to the cheapest of the ``cheap`` modes whose error, estimated at
-    ``rows`` exact probe rows (`primeify.layers.probe`), is at most the budget, else exact attention.
-
-    The estimate is the rows' squared error through the head's slice of the output projection over their own
-    projected energy, so a budget of 0.05 lets a mode change what the head adds to the layer by about 5 % (in
-    energy) on the rows probed. ``observe=True``: every head exact, each layer's estimates recorded
-    (``last_probe_errors``, (B, H, 3) in `PROBED` order) on the teacher's own hidden states, for calibrating a
-    budget (`primeify.evaluate.calibrate.calibrate_probe_budget`).
-
-    Args:
-        budget: an override of the layer's ``probe_budget``; None: the layer's (`PrimeAttention.set_probe_budget`).
-        rows: probe rows per head.
-        cheap: the cheap modes to choose among (`PROBED` names; without ``surrogate`` no router runs).
-        observe: estimate only, and run exact attention.
-    """
-
-    budget: float | None = None
-    rows: int = PrimeConfig.probe_rows
-    cheap: tuple[str, ...] = tuple(PrimeConfig.probe_modes.split("+"))
-    observe: bool = False
-    name: ClassVar[str] = "probe"
-
-    def __post_init__(self) -> None:
-        if self.budget is not None and not self.budget >= 0:  # NaN fails too
-            raise InputError(f"the probe budget must be a number >= 0, got {self.budget}")
-        if self.rows < 1:
-            raise InputError(f"probe rows must be >= 1, got {self.rows}")
-        cheap = tuple(self.cheap)
-        if not cheap or any(m not in PROBED for m in cheap):
-            raise InputError(f"the probe's cheap modes are among {PROBED}, got {self.cheap}")
-        object.__setattr__(self, "cheap", tuple(m for m in PROBED if m in cheap))  # cheapest first
-
-    def best_error(self, errors: Tensor) -> Tensor:
-        """(B, H): the smallest estimated error (B, H, 3) among the policy's cheap modes."""
-        return errors[..., [PROBED.index(m) for m in self.cheap]].amin(dim=-1)
-
-    def assign(self, errors: Tensor, budget: float | None = None) -> Tensor:
-        """Modes (B, H) from estimated errors (B, H, 3) in `PROBED` order.
-
-        Args:
-            errors: (B, H, 3) estimates (a mode not estimated is inf).
-            budget: the layer's, used where the policy has none of its own.
-        """
-        budget = self.budget if self.budget is not None else budget
-        if budget is None:
-            raise InputError("ProbePolicy(budget=None) has no budget of its own: pass the layer's, or give the policy one")
-        modes = torch.full(errors.shape[:-1], int(EXACT), dtype=torch.long, device=errors.device)
-        for mode in reversed(self.cheap):  # the cheapest mode under the budget is written last
-            modes[errors[..., PROBED.index(mode)] <= budget] = int(Mode[mode.upper()])
-        return modes
-
-    @property
-    def gated(self) -> bool:
-        """Whether the layer's ``min_tokens`` gate applies: yes, unless the policy only observes."""
-        return not self.observe
-
-    def route(self, layer: PrimeAttention, x: Tensor, call: BoundCall) -> Routing:
-        """Each head to the cheapest mode whose estimated error is within the budget (the policy's own, else the
-        layer's); with ``observe`` the original module, the estimates recorded (``layer.last_probe_errors``)."""
-        q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
-        # The router runs only where a surrogate may need its routing vector as context.
-        r, s = layer.router(q, k) if "surrogate" in self.cheap else (None, None)  # (B, H, N), (B, H)
-        errors = layer.probe_errors(q, k, v, r, self.rows, self.cheap)  # (B, H, 3)
-        layer._check_finite(x, errors[..., PROBED.index(self.cheap[0])])
-        layer.last_probe_errors = errors
-        s = None if s is None else layer._saliency(s, x.shape[1])
-        if self.observe:  # the original output, the estimates recorded
-            return None, _all_exact(layer, x), s
-        modes = self.assign(errors, layer.probe_budget)
-        return layer._routed(q, k, v, r, modes), modes, s
-
-
 @dataclass(frozen=True)
 class StaticPolicy:
     """One mode per head, the same for every input (`Mode` values, head order)."""
@@ -486,7 +357,7 @@ class LayerPolicy:
         q, k, v = layer.routed_qkv(x, call)  # (B, H, N, d) each
         out, s = self.forward_layer(layer, q, k, v)  # (B, H, N, d), (B, H)
         layer._check_finite(x, s)
-        return out.transpose(1, 2), _all_exact(layer, x), layer._saliency(s, x.shape[1])  # (B, N, H, d)
+        return out.transpose(1, 2), all_exact(layer, x), layer._saliency(s, x.shape[1])  # (B, N, H, d)
 
 
 Policy = Union[ExactPolicy, RoutedPolicy, SoftPolicy, FixedPolicy, ProbePolicy, StaticPolicy, LayerPolicy]

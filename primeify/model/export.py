@@ -30,7 +30,9 @@ from ..errors import ArtifactError
 from ..files import atomic_write, write_json
 from ..layers.attention import PrimeAttention
 from ..layers.config import PrimeConfig, check_thresholds
-from ..layers.policy import MODE_NAMES, ProbePolicy, RoutedPolicy, StaticPolicy, make_policy
+from ..layers.modes import MODE_NAMES
+from ..layers.policy import RoutedPolicy, StaticPolicy, make_policy
+from ..layers.probe_policy import ProbePolicy
 from ..version import __version__
 from .state import WrapState, check_not_merged, prime_layers
 

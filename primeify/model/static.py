@@ -19,7 +19,8 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import InputError
-from ..layers.policy import COST_RANK, MODE_NAMES, Mode, StaticPolicy  # StaticPolicy lives with the other policies
+from ..layers.modes import COST_RANK, MODE_NAMES, Mode
+from ..layers.policy import StaticPolicy  # StaticPolicy lives with the other policies
 from .surgery import min_tokens_set_to, prime_layers, temporary_policy
 
 if TYPE_CHECKING:

@@ -22,7 +22,8 @@ from ..errors import AlreadyWrappedError, InputError, NotWrappedError
 from ..layers.attention import PrimeAttention
 from ..layers.config import PrimeConfig, check_thresholds
 from ..layers.gate import CACHE_NAME, AutoGate
-from ..layers.policy import MODE_NAMES, Policy, StaticPolicy, make_policy
+from ..layers.modes import MODE_NAMES
+from ..layers.policy import Policy, StaticPolicy, make_policy
 from .export import read_artifact
 from .state import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
 

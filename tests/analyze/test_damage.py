@@ -8,7 +8,8 @@ import primeify
 from primeify.adapters import get_adapter
 from primeify.analyze.damage import CRITERIA, DAMAGE_METRICS, head_damage, spearman
 from primeify.evaluate.compare import output_errors, run_under
-from primeify.layers.policy import EXACT, MEAN, StaticPolicy
+from primeify.layers.modes import EXACT, MEAN
+from primeify.layers.policy import StaticPolicy
 from primeify.model.static import plan_by_damage
 
 

@@ -13,7 +13,7 @@ from primeify.bench.floor import FloorAttention
 from primeify.bench.layer import crossover, loglog_slopes
 from primeify.cli import main
 from primeify.layers.attention import PrimeAttention
-from primeify.layers.policy import EXACT, MEAN, SURROGATE
+from primeify.layers.modes import EXACT, MEAN, SURROGATE
 from primeify.layers.reference import ReferenceAttention, grid_positions
 from primeify.layers.spec import AttentionSpec
 
@@ -81,7 +81,7 @@ def test_a_sweep_has_a_row_per_token_count_with_the_fixed_mix(monkeypatch):
 
 
 def test_the_probe_column_runs_the_probe_criterion_at_the_fixed_mix_s_exact_share():
-    from primeify.layers.policy import STRIDED
+    from primeify.layers.modes import STRIDED
 
     rows = bench_layer([64, 128], dim=32, heads=8, fractions=(0.5, 0.25, 0.25), warmup=0, repeats=1, probe=True)
     for r in rows:

@@ -22,7 +22,7 @@ Heads of 8 channels, attention logits q.k / sqrt(8):
 import torch
 from torch import Tensor, nn
 
-from primeify.layers.policy import EXACT, MEAN, SURROGATE
+from primeify.layers.modes import EXACT, MEAN, SURROGATE
 from primeify.layers.reference import ReferenceAttention
 
 FRAMES, PATCH, SIDE, SPECIAL = 3, 7, 42, 5

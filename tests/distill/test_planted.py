@@ -6,7 +6,7 @@ from planted import FRAMES, PLANTED_MODES, SIDE, PlantedTeacher
 import primeify
 from primeify.data.synthetic import SyntheticScenes
 from primeify.distill.trainer import Distiller
-from primeify.layers.policy import SURROGATE
+from primeify.layers.modes import SURROGATE
 from primeify.pipeline.recipe import validate_recipe
 
 
