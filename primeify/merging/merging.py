@@ -42,9 +42,8 @@ from ..errors import BackboneMismatchError, MergingError
 from ..layers.attention import PrimeAttention
 from ..layers.passthrough import PassThrough
 from ..layers.spec import AttentionSpec, BoundCall
-from ..model.state import MERGE_STATE, WrapState, check_not_merged, prime_layers, replace_module
+from ..model.state import MERGE_STATE, WrapState, prime_layers, replace_module
 from .merge_plan import (
-    DST_STRIDE,
     MergePlan,
     MergeStats,
     SharedPlans,
@@ -58,9 +57,8 @@ from .merge_plan import (
     unmerge,
 )
 
-__all__ = ["MergedAttention", "MergePlan", "MergeStats", "SharedPlans", "MATCH_METRICS", "DST_STRIDE", "check_ratio", "partition",
-           "bipartite_match", "plan_merge", "merge", "unmerge", "merge_tokens", "unmerge_tokens", "merged_layers",
-           "check_not_merged", "merging_report", "format_merging_report"]
+__all__ = ["MergedAttention", "MATCH_METRICS", "merge_tokens", "unmerge_tokens", "merged_layers", "merging_report",
+           "format_merging_report"]
 
 MATCH_METRICS = ("tokens", "keys")
 _STATE = MERGE_STATE
